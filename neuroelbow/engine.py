@@ -1,0 +1,194 @@
+"""The batched engine: all trials of a run advance together in one compiled loop.
+
+Layers (nengo's habit): :mod:`neuroelbow.params` says what the model *is*,
+:func:`build_state` *builds* it into (trial x muscle x unit) arrays, and
+:func:`run` *runs* it through :func:`neuroelbow.kernels.simulate`.
+
+Randomness: one seed per run.  Trial j of condition c in stream s gets
+``SeedSequence(seed, spawn_key=(s, c, j))``, whose words are the 64-bit keys of its
+units' counter-based streams.  A trial's draws therefore depend only on
+(seed, s, c, j), not on batch size, order or thread count.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import kernels as K
+from .params import ModelParams
+from .plant import Plant, mj_step_address
+from .pool import firing_rate
+
+__all__ = ["trial_keys", "build_state", "run", "RunResult", "SimulationError", "MovementInputs"]
+
+STREAM_LEVELS, STREAM_MVC, STREAM_CALIBRATION, STREAM_FLEX = 0, 1, 2, 3
+
+
+class SimulationError(RuntimeError):
+    """A trial reached a non-finite state or left the joint's range."""
+
+
+def trial_keys(seed: int, stream: int, conditions, trials, n_muscles: int, n_units: int) -> np.ndarray:
+    """Unit stream keys (T, M, U) uint64 for trials (conditions[t], trials[t]) of stream."""
+    conditions = np.broadcast_to(np.asarray(conditions, dtype=np.int64), np.shape(trials))
+    keys = np.empty((len(conditions), n_muscles, n_units), dtype=np.uint64)
+    for t, (c, j) in enumerate(zip(conditions, np.asarray(trials))):
+        ss = np.random.SeedSequence(int(seed), spawn_key=(int(stream), int(c), int(j)))
+        keys[t] = ss.generate_state(n_muscles * n_units, dtype=np.uint64).reshape(n_muscles, n_units)
+    return keys
+
+
+@dataclass
+class State:
+    """Per-unit state, each (T, M, U): gamma (mol/l), lce (m), nfr, t_next (s), counter."""
+
+    g: np.ndarray
+    l: np.ndarray
+    n: np.ndarray
+    tn: np.ndarray
+    c: np.ndarray
+    out_f: np.ndarray
+    out_q: np.ndarray
+    out_s: np.ndarray
+
+
+def build_state(params: ModelParams, keys: np.ndarray, e_init: np.ndarray, lmtc: np.ndarray):
+    """Units at static equilibrium for their initial excitation e_init (T, M) at
+    musculotendon lengths lmtc (T, M): gamma at c nFR, nFR at its noise-free mean
+    FR/FR_max/2, lce where F_se = q Fmax F_isom (CE velocity zero).  Recruited units'
+    first discharge falls at a uniformly random phase of their first ISI.
+    Returns (State, (rte, fmax, kse), mp)."""
+    T, M, U = keys.shape
+    rte, fmax, kse = K.unit_constants(params, M)
+    mp = K.pack_params(params)
+    fr = firing_rate(np.asarray(e_init, float)[..., None], rte[None], params.pool)  # (T, M, U)
+    n = 0.5 * fr / params.pool.max_rate_pps
+    g = params.muscle.c_mol_l * n
+    lm = np.broadcast_to(np.asarray(lmtc, float)[..., None], (T, M, U))
+    lce = np.empty(T * M * U)
+    K.equilibrium_lce(lm.ravel().copy(), g.ravel().copy(),
+                      np.broadcast_to(fmax, (T, M, U)).ravel().copy(),
+                      np.broadcast_to(kse, (T, M, U)).ravel().copy(), mp, lce)
+    u0 = np.empty(T * M * U)
+    K.first_uniforms(keys.ravel(), u0)
+    with np.errstate(divide="ignore"):
+        tn = np.where(fr > 0, u0.reshape(T, M, U) / np.where(fr > 0, fr, 1.0), np.inf)
+    c = np.ones((T, M, U), dtype=np.uint64)  # draw 0 was the phase
+    st = State(g=g.copy(), l=lce.reshape(T, M, U), n=n.copy(), tn=tn, c=c,
+               out_f=np.zeros((T, M, U)), out_q=np.zeros((T, M, U)),
+               out_s=np.zeros((T, M, U), dtype=np.uint8))
+    return st, (rte, fmax, kse), mp
+
+
+@dataclass
+class MovementInputs:
+    """What the movement controller needs (built by :mod:`neuroelbow.movement`)."""
+
+    plan: np.ndarray  # (4, nsteps): angle (rad), speed (rad/s), feed-forward torque (N m), 0
+    ctl: np.ndarray  # controller constants, see movement.py
+    inv_table: np.ndarray  # (NL, NF) excitation at (length, force)
+    inv_grid: np.ndarray  # (l0, dl, df)
+    field: np.ndarray  # (kind, level, omega0)
+    theta0_rad: float
+    e_init: np.ndarray  # (2,) excitations at t = 0
+
+
+@dataclass
+class RunResult:
+    """hist (T, NCHANNEL, nsteps); detail: per-unit force/q/spikes of one trial."""
+
+    hist: np.ndarray
+    dt: float
+    detail: dict | None = None
+    keys: np.ndarray | None = field(default=None, repr=False)
+
+    def channel(self, name: str) -> np.ndarray:
+        """One channel (T, nsteps) by name, one of kernels.CHANNELS."""
+        return self.hist[:, K.CHANNELS.index(name), :]
+
+    @property
+    def time_s(self) -> np.ndarray:
+        return np.arange(self.hist.shape[2]) * self.dt
+
+
+def run(params: ModelParams, plant: Plant, keys: np.ndarray, nsteps: int, *,
+        excitation: np.ndarray | None = None, movement: MovementInputs | None = None,
+        detail_trial: int = -1, progress=None, chunk_steps: int = 1000) -> RunResult:
+    """Run T = len(keys) trials for nsteps of the plant's dt.
+
+    Isometric (the joint held by MuJoCo's `hold` constraint) when excitation (T, 2)
+    is given; moving under the movement controller when movement is given.
+    progress, if given, is called with the fraction done after each chunk."""
+    if (excitation is None) == (movement is None):
+        raise ValueError("give exactly one of excitation (isometric) or movement")
+    T = keys.shape[0]
+    isometric = excitation is not None
+    r_f, r_e = plant.moment_arms_m
+    theta_ref = math.radians(params.plant.theta_ref_deg)
+    lref = params.muscle.l_mtc_ref_m
+    if isometric:
+        e0 = np.ascontiguousarray(np.broadcast_to(np.asarray(excitation, float), (T, 2)))
+        theta0 = math.radians(params.plant.hold_angle_deg)
+        e_init = e0
+        ctrl_kind = K.CTRL_CONSTANT
+        plan = np.zeros((4, 1))
+        ctl = np.zeros(6)
+        inv_table = np.zeros((2, 2))
+        inv_grid = np.ones(3)
+        fld = np.array([K.FIELD_NONE, 0.0, 1.0])
+    else:
+        e0 = np.zeros((T, 2))
+        theta0 = movement.theta0_rad
+        e_init = np.broadcast_to(movement.e_init, (T, 2))
+        ctrl_kind = K.CTRL_MOVEMENT
+        plan, ctl, inv_table, inv_grid, fld = (movement.plan, movement.ctl, movement.inv_table,
+                                               movement.inv_grid, movement.field)
+        if plan.shape[1] < nsteps:
+            raise ValueError("the movement plan is shorter than the run")
+    lmtc0 = np.array([lref - r_f * (theta0 - theta_ref), lref + r_e * (theta0 - theta_ref)])
+    st, (rte, fmax, kse), mp = build_state(params, keys, e_init, np.broadcast_to(lmtc0, (T, 2)))
+    trials = plant.make_trials(T, isometric=isometric, theta0_rad=theta0)
+    hist = np.zeros((T, K.NCHANNEL, nsteps))
+    U = keys.shape[2]
+    if 0 <= detail_trial < T:
+        det = (np.zeros((nsteps, 2, U)), np.zeros((nsteps, 2, U)), np.zeros((nsteps, 2, U), np.uint8))
+    else:
+        det = (np.zeros((0, 2, U)), np.zeros((0, 2, U)), np.zeros((0, 2, U), np.uint8))
+        detail_trial = -1
+    err = np.zeros((T, 3))
+    lo, hi = plant.range_rad
+    margin = math.radians(5.0)  # the soft joint limit may be pressed a little; beyond this is a fault
+    ndelay = int(ctl[4]) + 1
+    buf_th = np.full((T, ndelay), theta0)
+    buf_om = np.zeros((T, ndelay))
+    args_mid = (mj_step_address(), plant.model._address, trials.addrs,
+                plant.sensor_offsets(), r_f, r_e, theta_ref, lref, lo - margin, hi + margin, e0,
+                ctrl_kind, np.ascontiguousarray(plan), np.ascontiguousarray(ctl, dtype=float),
+                np.ascontiguousarray(inv_table), np.ascontiguousarray(inv_grid, dtype=float),
+                np.ascontiguousarray(fld, dtype=float), rte, fmax, kse, keys, mp,
+                st.g, st.l, st.n, st.tn, st.c, st.out_f, st.out_q, st.out_s,
+                buf_th, buf_om, hist, detail_trial, det[0], det[1], det[2], err)
+    for k0 in range(0, int(nsteps), int(chunk_steps)):
+        k1 = min(int(nsteps), k0 + int(chunk_steps))
+        K.simulate(k0, k1, plant.dt, *args_mid)
+        if progress is not None:
+            progress(k1 / nsteps)
+    bad = np.flatnonzero(err[:, 0] != K.ERR_NONE)
+    if bad.size:
+        i = bad[0]
+        k = int(err[i, 1])
+        what = ("a non-finite state (force + angle + speed = %r)" % err[i, 2]
+                if err[i, 0] == K.ERR_NONFINITE else
+                "the joint leaving its range (angle %.2f deg, range %.1f..%.1f deg)"
+                % (math.degrees(err[i, 2]), math.degrees(lo), math.degrees(hi)))
+        raise SimulationError(
+            f"trial {i} stopped at t = {k * plant.dt:.3f} s with {what}; flexor force "
+            f"{hist[i, K.CH_F_FLEX, k]:.4g} N, extensor force {hist[i, K.CH_F_EXT, k]:.4g} N "
+            f"({bad.size} of {T} trials failed)")
+    detail = None
+    if detail_trial >= 0:
+        detail = {"trial": detail_trial, "unit_force_n": det[0], "active_state": det[1], "spikes": det[2]}
+    return RunResult(hist=hist, dt=plant.dt, detail=detail, keys=keys)

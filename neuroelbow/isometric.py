@@ -1,0 +1,199 @@
+"""The paper's isometric experiment (Fig. 3; MODEL.md section 4).
+
+The joint is held by MuJoCo's `hold` constraint at l_mtc = 0.312 m, the antagonist
+at rest.  For each level, N independent trials of T seconds at constant E; the
+first `discard_s` are dropped.  Per trial: mean, SD and CV of the flexor force
+(the sum of its units' tendon forces).  Reported: each as mean and SD across trials
+(sample SD, ddof = 1), %MVC, and MuJoCo's measured joint torque.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import engine
+from .kernels import static_force
+from .params import ModelParams, ParameterError
+from .plant import Plant
+
+__all__ = ["IsometricProtocol", "run_isometric", "MVC_EXCITATION", "MORITZ_2005_CV"]
+
+MVC_EXCITATION = 100.0
+
+# Moritz et al. 2005 (first dorsal interosseous), CV of force (%) vs %MVC, read from
+# their figure (MODEL.md section 4).
+MORITZ_2005_CV = {2: 4.9, 5: 2.6, 15: 1.4, 30: 1.5, 50: 1.75, 70: 1.4, 85: 1.2, 95: 1.1}
+
+
+@dataclass(frozen=True)
+class IsometricProtocol:
+    trials: int = 20
+    duration_s: float = 3.0
+    discard_s: float = 1.0
+    antagonist_excitation: float = 0.0
+
+    def __post_init__(self):
+        if not isinstance(self.trials, int) or self.trials < 1:
+            raise ParameterError(f"trials={self.trials!r} must be a positive integer")
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ParameterError(f"duration={self.duration_s!r} s must be a positive number")
+        if not (math.isfinite(self.discard_s) and 0 <= self.discard_s < self.duration_s):
+            raise ParameterError(f"discard={self.discard_s!r} s must be >= 0 and < duration ({self.duration_s} s)")
+        if not (math.isfinite(self.antagonist_excitation) and 0 <= self.antagonist_excitation <= 100):
+            raise ParameterError(f"antagonist excitation={self.antagonist_excitation!r} must be in [0, 100]")
+
+    def nsteps(self, dt: float) -> int:
+        return int(round(self.duration_s / dt))
+
+    def first_kept(self, dt: float) -> int:
+        return int(round(self.discard_s / dt))
+
+
+def _stats(x: np.ndarray) -> dict:
+    x = np.asarray(x, float)
+    return {"mean": float(x.mean()), "sd": float(x.std(ddof=1)) if x.size > 1 else 0.0}
+
+
+def _trial_measures(res: engine.RunResult, k0: int):
+    f = res.channel("flexor_force_n")[:, k0:]
+    mean = f.mean(axis=1)
+    sd = f.std(axis=1)
+    return {"mean": mean, "sd": sd, "cv_pct": 100.0 * sd / mean,
+            "torque": res.channel("joint_torque_nm")[:, k0:].mean(axis=1),
+            "hold": res.channel("holding_torque_nm")[:, k0:].mean(axis=1),
+            "angle_ptp": np.ptp(res.channel("angle_rad"), axis=1)}
+
+
+def _run_batch(params, plant, excitations, conds, stream, protocol, seed, progress=None, detail_trial=-1):
+    """Run len(excitations) levels x N trials in one batch; per-trial measures per level."""
+    N = protocol.trials
+    L = len(excitations)
+    keys = engine.trial_keys(seed, stream, np.repeat(conds, N), np.tile(np.arange(N), L),
+                             2, params.pool.n_units)
+    e = np.zeros((L * N, 2))
+    e[:, 0] = np.repeat(excitations, N)
+    e[:, 1] = protocol.antagonist_excitation
+    res = engine.run(params, plant, keys, protocol.nsteps(plant.dt), excitation=e,
+                     progress=progress, detail_trial=detail_trial)
+    m = _trial_measures(res, protocol.first_kept(plant.dt))
+    per_level = [{k: v[i * N:(i + 1) * N] for k, v in m.items()} for i in range(L)]
+    return per_level, res
+
+
+def measure_mvc(params: ModelParams, plant: Plant, protocol: IsometricProtocol, seed: int) -> float:
+    """MVC force (N): mean flexor force at full excitation E = 100, over the protocol's trials."""
+    lv, _ = _run_batch(params, plant, np.array([MVC_EXCITATION]), np.array([0]), engine.STREAM_MVC,
+                       protocol, seed)
+    return float(lv[0]["mean"].mean())
+
+
+def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=5e-3, max_iter=12):
+    """Excitations whose mean flexor force is targets_pct % of mvc_n.
+
+    Mean force rises monotonically with E, so f(E) = target is solved, on the
+    experiment's own trials (common random numbers: the same seeds at every E, so
+    f(E) is a deterministic monotone function and its root is well defined).  Each
+    level keeps a bracket; the next E is the secant (Illinois) point when both ends
+    are known, else a Newton step using the slope of the static (noise-free) force
+    curve, which also gives the first guess.  Levels stop once within rtol of their
+    target, or when their bracket is narrower than 1e-4 (a target inside a
+    recruitment step of the curve); only unfinished levels are re-run.
+    Returns (excitations, per-level measures of each accepted run)."""
+    targets = np.asarray(targets_pct, float) / 100.0 * mvc_n
+    L = targets.size
+    egrid = np.linspace(0.0, 100.0, 4001)
+    fstat = static_force(egrid, params.muscle.l_mtc_ref_m, params)
+    if (targets > fstat[-1] * 1.2).any():
+        i = int(np.flatnonzero(targets > fstat[-1] * 1.2)[0])
+        raise ParameterError(f"target {targets_pct[i]} %MVC is not reachable with E <= 100")
+    slope = np.gradient(fstat, egrid)
+    e = np.interp(targets, fstat, egrid)
+    lo, hi = np.zeros(L), np.full(L, 100.0)
+    flo, fhi = np.full(L, np.nan), np.full(L, np.nan)
+    side = np.zeros(L)
+    accepted = [None] * L
+    err = np.full(L, np.inf)
+    active = np.arange(L)
+    for it in range(max_iter):
+        lv, _ = _run_batch(params, plant, e[active], active, engine.STREAM_LEVELS, protocol, seed)
+        for j, i in enumerate(active):
+            fe = lv[j]["mean"].mean() - targets[i]
+            err[i] = fe / targets[i]
+            accepted[i] = (e[i], lv[j])
+            if fe < 0:
+                if side[i] == -1 and np.isfinite(fhi[i]):
+                    fhi[i] *= 0.5
+                lo[i], flo[i], side[i] = e[i], fe, -1
+            else:
+                if side[i] == 1 and np.isfinite(flo[i]):
+                    flo[i] *= 0.5
+                hi[i], fhi[i], side[i] = e[i], fe, 1
+        if log:
+            log(f"  calibration {it + 1}: {active.size} level(s), max |error| "
+                f"{100 * np.max(np.abs(err[active])):.3f} % of target")
+        done = (np.abs(err) <= rtol) | (hi - lo < 1e-4)
+        active = np.flatnonzero(~done)
+        if active.size == 0:
+            break
+        for i in active:
+            if np.isfinite(flo[i]) and np.isfinite(fhi[i]):
+                e[i] = hi[i] - fhi[i] * (hi[i] - lo[i]) / (fhi[i] - flo[i])
+            else:
+                fe = err[i] * targets[i]
+                cand = e[i] - fe / max(np.interp(e[i], egrid, slope), 1e-6)
+                e[i] = min(max(cand, lo[i]), hi[i])
+            if not lo[i] < e[i] < hi[i]:
+                e[i] = 0.5 * (lo[i] + hi[i])
+    exc = np.array([a[0] for a in accepted])
+    return exc, [a[1] for a in accepted]
+
+
+def run_isometric(params: ModelParams, plant: Plant, *, excitations=None, target_mvc_pct=None,
+                  protocol: IsometricProtocol | None = None, seed: int = 0, log=None,
+                  detail_trial: int = -1) -> tuple[dict, engine.RunResult]:
+    """The isometric experiment; returns (the JSON-ready result dict, the run of the levels)."""
+    protocol = protocol or IsometricProtocol()
+    if (excitations is None) == (target_mvc_pct is None):
+        raise ParameterError("give exactly one of excitations or target %MVC levels")
+    mvc = measure_mvc(params, plant, protocol, seed)
+    if log:
+        log(f"MVC force {mvc:.1f} N (E = 100, {protocol.trials} trials)")
+    if target_mvc_pct is not None:
+        targets = [float(x) for x in target_mvc_pct]
+        exc, lv = calibrate(params, plant, targets, mvc, protocol, seed, log=log)
+        res = None
+        if detail_trial >= 0:  # re-run the accepted levels (same seeds) to keep the traces
+            lv, res = _run_batch(params, plant, exc, np.arange(len(exc)), engine.STREAM_LEVELS,
+                                 protocol, seed, detail_trial=detail_trial)
+    else:
+        exc = np.asarray(excitations, float)
+        targets = [None] * exc.size
+        lv, res = _run_batch(params, plant, exc, np.arange(exc.size), engine.STREAM_LEVELS,
+                             protocol, seed, detail_trial=detail_trial)
+    levels = []
+    for e, tgt, m in zip(exc, targets, lv):
+        levels.append({
+            "excitation": float(e),
+            "target_mvc_pct": tgt,
+            "mean_force_n": _stats(m["mean"]),
+            "sd_force_n": _stats(m["sd"]),
+            "cv_force_pct": _stats(m["cv_pct"]),
+            "mean_force_mvc_pct": float(100.0 * m["mean"].mean() / mvc),
+            "joint_torque_nm": _stats(m["torque"]),
+            "holding_torque_nm": _stats(m["hold"]),
+            "max_joint_excursion_rad": float(m["angle_ptp"].max()),
+        })
+    out = {
+        "scenario": "isometric",
+        "seed": int(seed),
+        "trials": protocol.trials,
+        "duration_s": protocol.duration_s,
+        "discard_s": protocol.discard_s,
+        "mvc_force_n": mvc,
+        "antagonist_excitation": protocol.antagonist_excitation,
+        "levels": levels,
+    }
+    return out, res

@@ -1,0 +1,481 @@
+"""Numerics: every equation of the muscle model, under one JIT policy.
+
+Layout: arrays over motor units are (trial x muscle x unit) = (T, M, U); muscle 0
+is the flexor, 1 the extensor.  Per-unit constants are (M, U).  Scalar model
+constants travel in one float64 vector ``mp`` indexed by the ``P_*`` names below.
+
+Randomness is counter-based: the k-th draw of a unit is a pure function of that
+unit's 64-bit key and k (SplitMix64 finaliser, Box-Muller for normals).  A unit's
+noise therefore does not depend on the scheduling of threads or on which other
+trials share the batch: batched and one-at-a-time runs are bit-identical.  Keys
+come from ``numpy.random.SeedSequence`` (see :mod:`neuroelbow.engine`).
+
+The fused loop :func:`simulate` advances the muscles and calls MuJoCo's own
+``mj_step`` (through its C address) for every trial, in parallel over trials, with
+no Python inside the 1 ms step loop.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numba
+import numpy as np
+from llvmlite import ir
+from numba import prange
+from numba.core import cgutils, types
+from numba.extending import intrinsic
+
+from .params import ModelParams
+from .pool import peak_forces, recruitment_thresholds, tendon_stiffness
+
+# One JIT policy for the package (numba-stats' habit): cached to disk so a second
+# process does not recompile, numpy error model (division by zero gives inf/nan
+# like NumPy rather than raising), and no GIL so MuJoCo threads may run alongside.
+jit = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True)
+# inner scalar kernels, inlined at numba IR level into their callers
+ijit = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True, inline="always")
+pjit = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True, parallel=True)
+
+# --- indices into the constant vector mp -------------------------------------------------
+(P_C, P_TAU_ACT, P_TAU_REL, P_Q0, P_G, P_LAM, P_SLACK, P_LOPT, P_W, P_AREL, P_BREL,
+ P_FECC, P_SIGMA, P_FLIN, P_GAIN, P_MFR, P_FRMAX, P_CV, P_REFR, NPARAM) = range(20)
+
+# --- output channels of simulate() ------------------------------------------------------
+(CH_F_FLEX, CH_F_EXT, CH_E_FLEX, CH_E_EXT, CH_ANGLE, CH_VEL, CH_TORQUE, CH_HOLD,
+ CH_RESIST, NCHANNEL) = range(10)
+CHANNELS = ("flexor_force_n", "extensor_force_n", "flexor_excitation", "extensor_excitation",
+            "angle_rad", "velocity_rad_s", "joint_torque_nm", "holding_torque_nm",
+            "resistive_torque_nm")
+
+# --- controller kinds and field kinds ---------------------------------------------------
+CTRL_CONSTANT, CTRL_MOVEMENT = 0, 1
+FIELD_NONE, FIELD_CONSTANT, FIELD_VISCOUS = 0, 1, 2
+
+# --- error codes reported by simulate() -------------------------------------------------
+ERR_NONE, ERR_NONFINITE, ERR_RANGE = 0, 1, 2
+
+
+def pack_params(params: ModelParams) -> np.ndarray:
+    """The constant vector mp, shape (NPARAM,)."""
+    m, p = params.muscle, params.pool
+    mp = np.empty(NPARAM)
+    mp[P_C], mp[P_TAU_ACT], mp[P_TAU_REL], mp[P_Q0] = m.c_mol_l, m.tau_act_s, m.tau_rel_s, m.q0
+    mp[P_G], mp[P_LAM], mp[P_SLACK], mp[P_LOPT] = m.G_l_mol, m.lam, m.lse_slack_m, m.lce_opt_m
+    mp[P_W], mp[P_AREL], mp[P_BREL] = m.width, m.a_rel, m.b_rel_per_s
+    mp[P_FECC], mp[P_SIGMA], mp[P_FLIN] = m.f_ecc, m.sigma, m.f_lin_frac
+    mp[P_GAIN], mp[P_MFR], mp[P_FRMAX] = p.rate_gain_pps, p.min_rate_pps, p.max_rate_pps
+    mp[P_CV], mp[P_REFR] = p.isi_cv, p.refractory_s
+    return mp
+
+
+def unit_constants(params: ModelParams, n_muscles: int = 2):
+    """(rte, fmax, kse), each shape (M, U): both muscles share the pool (an equivalent pair)."""
+    rte = recruitment_thresholds(params.pool)
+    fmax = peak_forces(params.pool)
+    kse = tendon_stiffness(fmax, params.muscle)
+    tile = lambda a: np.ascontiguousarray(np.broadcast_to(a, (n_muscles, a.size)))
+    return tile(rte), tile(fmax), tile(kse)
+
+
+# ========================================================================================
+# Counter-based random numbers
+# ========================================================================================
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+_S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
+_ONE = np.uint64(1)
+_TWO = np.uint64(2)
+_INV53 = 1.0 / 9007199254740992.0  # 2**-53
+
+
+@ijit
+def splitmix64(x):
+    """SplitMix64 finaliser of a uint64 (Steele et al. 2014)."""
+    z = x
+    z = (z ^ (z >> _S30)) * _MIX1
+    z = (z ^ (z >> _S27)) * _MIX2
+    return z ^ (z >> _S31)
+
+
+@ijit
+def uniform01(key, counter):
+    """Uniform on (0, 1], the counter-th draw of stream key."""
+    z = splitmix64(key + counter * _GOLDEN)
+    return (float(z >> _S11) + 1.0) * _INV53
+
+
+@ijit
+def std_normal(key, counter):
+    """Standard normal from draws 2*counter and 2*counter+1 of stream key (Box-Muller)."""
+    u1 = uniform01(key, _TWO * counter)
+    u2 = uniform01(key, _TWO * counter + _ONE)
+    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+
+
+# ========================================================================================
+# The Hill-type unit (MODEL.md section 3)
+# ========================================================================================
+@ijit
+def force_length(lce, mp):
+    """F_isom = max(1 - ((lce/lce_opt - 1)/w)^2, 1e-5) (paper eq. 4)."""
+    x = (lce / mp[P_LOPT] - 1.0) / mp[P_W]
+    return max(1.0 - x * x, 1e-5)
+
+
+@ijit
+def active_state(gamma, lce, mp):
+    """q = (q0 + (rho gamma)^3) / (1 + (rho gamma)^3), rho = G lce (lam-1)/(lam lce_opt - lce) (eq. 2)."""
+    lam = mp[P_LAM]
+    rho = mp[P_G] * lce * (lam - 1.0) / (lam * mp[P_LOPT] - lce)
+    rg = rho * gamma
+    rg3 = rg * rg * rg
+    return (mp[P_Q0] + rg3) / (1.0 + rg3)
+
+
+@ijit
+def ce_velocity(f, q, fiso, lce, mp):
+    """CE velocity dlce/dt in m/s (negative = shortening) given normalised force
+    f = F_ce / (q Fmax) (paper eqs. 5-6 as restated in MODEL.md section 3).
+
+    Eccentric branch: we implement MODEL.md's reading of the paper's eq. 6, with the
+    lce_opt factor the printed formula omits and the denominator
+    sigma (F_isom + v_shape), so both branches are in m/s, meet at v = 0, and the
+    eccentric slope df/dv at v = 0 is sigma times the concentric one.  Beyond
+    f_lin = F_isom (1 + f_lin_frac (F_ecc - 1)) the hyperbola continues along its
+    tangent (the linear eccentric condition), so v stays finite and C1.
+    """
+    lopt = mp[P_LOPT]
+    vscale = min(1.0, 3.333 * q) * mp[P_BREL]
+    vshape = mp[P_AREL] * fiso if lce >= lopt else mp[P_AREL]
+    if f <= fiso:
+        return -vscale * lopt * ((fiso + vshape) / (f + vshape) - 1.0)
+    one_m_fecc = (1.0 - mp[P_FECC]) * fiso
+    p1 = -vscale * one_m_fecc * one_m_fecc / (mp[P_SIGMA] * (fiso + vshape))
+    p2 = -mp[P_FECC] * fiso
+    p3 = -p1 / (fiso + p2)
+    flin = fiso * (1.0 + mp[P_FLIN] * (mp[P_FECC] - 1.0))
+    if f <= flin:
+        return lopt * (p1 / (f + p2) + p3)
+    d = flin + p2
+    return lopt * (p1 / d + p3 - p1 / (d * d) * (f - flin))
+
+
+@jit
+def muscles_step_trial(i, t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn, c,
+                       out_f, out_q, out_s, force):
+    """Trial i's muscles by one step dt from time t (s).
+
+    e, lmtc, force: (M,) excitation, musculotendon length (m), muscle force (N, the
+    sum of the units' tendon forces at the step's start).  State arrays (T, M, U)
+    are updated in place at [i].  (The unit body is written out in this loop rather
+    than in a helper: passing per-unit array views cost 3x the arithmetic.)
+
+    Discharge process (MODEL.md s.2): while E >= RTE the unit fires at
+    FR = min(g (E - RTE) + mfr, FR_max); at each discharge the next ISI is
+    (1/FR)(1 + cv xi), floored at the refractory period, and the halved normalised
+    rate nFR = (1/ISI)/FR_max/2 is held until the next discharge.  Discharges whose
+    time falls in [t, t + dt) act within this step.
+    DECISION (MODEL.md s.2 first-discharge phase): a unit recruited during a run has
+    nFR = 0 until its first discharge, which falls at a uniformly random phase of
+    its first ISI, so units never start in lockstep.
+
+    Contraction (MODEL.md s.3), explicit Euler: Ca2+ gamma with tau_act/tau_rel,
+    active state q(gamma, lce), tendon force from lse, CE velocity from the
+    force-velocity relation at f = F_se / (q Fmax).
+    """
+    gain, mfr, frmax, cv, refr = mp[P_GAIN], mp[P_MFR], mp[P_FRMAX], mp[P_CV], mp[P_REFR]
+    slack, cmax, t_act, t_rel = mp[P_SLACK], mp[P_C], mp[P_TAU_ACT], mp[P_TAU_REL]
+    t_end = t + dt
+    for m in range(rte.shape[0]):
+        total = 0.0
+        em = e[m]
+        lm = lmtc[m]
+        for u in range(rte.shape[1]):
+            spiked = 0
+            r = rte[m, u]
+            if em >= r:
+                fr = min(gain * (em - r) + mfr, frmax)
+                if tn[i, m, u] == np.inf:  # newly recruited: random first phase
+                    tn[i, m, u] = t + uniform01(keys[i, m, u], c[i, m, u]) / fr
+                    c[i, m, u] += _ONE
+                    n[i, m, u] = 0.0
+                while tn[i, m, u] < t_end:
+                    xi = std_normal(keys[i, m, u], c[i, m, u])
+                    c[i, m, u] += _ONE
+                    isi = max((1.0 + cv * xi) / fr, refr)
+                    n[i, m, u] = 0.5 / (isi * frmax)
+                    tn[i, m, u] += isi
+                    spiked = 1
+            else:
+                tn[i, m, u] = np.inf
+                n[i, m, u] = 0.0
+            lce = l[i, m, u]
+            gamma = g[i, m, u]
+            lse = lm - lce - slack
+            fse = kse[m, u] * lse * lse if lse > 0.0 else 0.0
+            fiso = force_length(lce, mp)
+            q = active_state(gamma, lce, mp)
+            v = ce_velocity(fse / (q * fmax[m, u]), q, fiso, lce, mp)
+            cn = cmax * n[i, m, u]
+            tau = t_act if cn >= gamma else t_rel
+            g[i, m, u] = gamma + dt * (cn - gamma) / tau
+            l[i, m, u] = lce + dt * v
+            out_q[i, m, u] = q
+            out_f[i, m, u] = fse
+            out_s[i, m, u] = spiked
+            total += fse
+        force[m] = total
+
+
+@pjit
+def step_muscles(t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn, c,
+                 out_f, out_q, out_s, force):
+    """All trials' muscles by one step, in parallel over trials.
+
+    e, lmtc, force: (T, M); keys, g (gamma, mol/l), l (lce, m), n (nFR), tn (next
+    discharge time, s; inf = not recruited), c (draw counter, uint64),
+    out_f (tendon force, N), out_q (active state), out_s (discharged, uint8): (T, M, U)."""
+    for i in prange(e.shape[0]):
+        muscles_step_trial(i, t, dt, e[i], lmtc[i], rte, fmax, kse, keys, mp, g, l, n, tn, c,
+                           out_f, out_q, out_s, force[i])
+
+
+@pjit
+def run_muscles(nsteps, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn, c,
+                out_f, out_q, out_s, force_hist):
+    """The muscle kernel alone for nsteps at constant e and lmtc (T, M): the
+    muscles' share of the cost floor. force_hist: (T, M, nsteps)."""
+    nt = e.shape[0]
+    for i in prange(nt):
+        force = np.empty(e.shape[1])
+        for k in range(nsteps):
+            muscles_step_trial(i, k * dt, dt, e[i], lmtc[i], rte, fmax, kse, keys, mp, g, l, n,
+                               tn, c, out_f, out_q, out_s, force)
+            for m in range(e.shape[1]):
+                force_hist[i, m, k] = force[m]
+
+
+# ========================================================================================
+# Calling MuJoCo from compiled code
+# ========================================================================================
+@intrinsic
+def _call_mj_step(typingctx, fn_addr, model_addr, data_addr):
+    """Call ``void mj_step(const mjModel*, mjData*)`` given its address.  The address
+    is a run-time value, so the compiled loop stays cacheable across processes."""
+    sig = types.void(types.int64, types.int64, types.int64)
+
+    def codegen(context, builder, signature, args):
+        fa, ma, da = args
+        vp = ir.IntType(8).as_pointer()
+        fnty = ir.FunctionType(ir.VoidType(), [vp, vp])
+        fn = builder.inttoptr(fa, fnty.as_pointer())
+        builder.call(fn, [builder.inttoptr(ma, vp), builder.inttoptr(da, vp)])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@intrinsic
+def _f64_ptr(typingctx, addr):
+    """A float64* from an address, for numba.carray over MjData's buffers."""
+    sig = types.CPointer(types.float64)(types.int64)
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], ir.DoubleType().as_pointer())
+
+    return sig, codegen
+
+
+# columns of the per-trial address table
+A_DATA, A_QPOS, A_QVEL, A_CTRL, A_QFRC_APPLIED, A_SENSOR, A_QFRC_CONSTRAINT, NADDR = range(8)
+
+
+@jit
+def interp_excitation(force, lmtc, table, l0, dl, df):
+    """Excitation giving mean force `force` (N) at musculotendon length lmtc (m), by
+    bilinear interpolation in table (NL, NF): rows are lengths l0 + i dl, columns
+    forces j df (the inverse static force-excitation relation)."""
+    nl, nf = table.shape
+    x = (lmtc - l0) / dl
+    x = min(max(x, 0.0), nl - 1.000001)
+    i = int(x)
+    fx = x - i
+    y = force / df
+    y = min(max(y, 0.0), nf - 1.000001)
+    j = int(y)
+    fy = y - j
+    a = table[i, j] * (1 - fy) + table[i, j + 1] * fy
+    b = table[i + 1, j] * (1 - fy) + table[i + 1, j + 1] * fy
+    return a * (1 - fx) + b * fx
+
+
+@pjit
+def simulate(k0, k1, dt, fn_step, model_addr, addrs, sens, r_flex, r_ext, theta_ref, lmtc_ref,
+             q_lo, q_hi, e0, ctrl_kind, plan, ctl, inv_table, inv_grid, field,
+             rte, fmax, kse, keys, mp, g, l, n, tn, c, out_f, out_q, out_s,
+             buf_th, buf_om, hist, det_trial, det_f, det_q, det_s, err):
+    """The closed loop for every trial, steps k0..k1-1 of dt, in parallel over trials.
+
+    Each step of each trial: read the joint angle and speed from its MjData; set the
+    excitations (constant e0, or the movement controller); set l_mtc from the angle;
+    advance the 2 x U units (their tendon forces at the step's start are the muscle
+    forces); write the forces to ctrl (N; the gear is the moment arm) and the
+    resistive field to qfrc_applied; call mj_step.
+
+    Shapes: addrs (T, NADDR) int64 of each trial's MjData; sens (3,) sensordata
+    offsets of angle, velocity, torque; e0 (T, M); plan (4, nsteps): planned angle
+    (rad), speed (rad/s), feed-forward torque (N m), unused; ctl: controller
+    constants (see movement.py); inv_table (NL, NF) and inv_grid (l0, dl, df);
+    field (kind, level, omega0); buf_th, buf_om (T, delay + 1): the feedback delay
+    lines, kept by the caller so a run may be cut into chunks; hist (T, NCHANNEL,
+    nsteps); det_*: (nsteps, M, U) for trial det_trial (or size 0); err (T, 3):
+    code, step, value.  A trial with err set is skipped.
+    """
+    nt = addrs.shape[0]
+    nm = rte.shape[0]
+    for i in prange(nt):
+        qpos = numba.carray(_f64_ptr(addrs[i, A_QPOS]), 1)
+        qvel = numba.carray(_f64_ptr(addrs[i, A_QVEL]), 1)
+        ctrl = numba.carray(_f64_ptr(addrs[i, A_CTRL]), 2)
+        qfrc = numba.carray(_f64_ptr(addrs[i, A_QFRC_APPLIED]), 1)
+        sdata = numba.carray(_f64_ptr(addrs[i, A_SENSOR]), sens.max() + 1)
+        qcon = numba.carray(_f64_ptr(addrs[i, A_QFRC_CONSTRAINT]), 1)
+        e = np.empty(nm)
+        lm = np.empty(nm)
+        force = np.empty(nm)
+        ndelay = buf_th.shape[1]
+        if err[i, 0] != ERR_NONE:
+            continue
+        for k in range(k0, k1):
+            t = k * dt
+            th = qpos[0]
+            om = qvel[0]
+            if ctrl_kind == CTRL_CONSTANT:
+                for m in range(nm):
+                    e[m] = e0[i, m]
+            else:
+                # movement controller (movement.py documents ctl): feed-forward torque
+                # plus optional delayed PD feedback on angle and speed error, split
+                # into flexor/extensor forces above a co-contraction force, each
+                # mapped to excitation through the inverse static relation.
+                slot = k % ndelay
+                buf_th[i, slot] = th
+                buf_om[i, slot] = om
+                tau = plan[2, k]
+                if ctl[5] > 0.0 and k >= ndelay - 1:
+                    kd_ = k - (ndelay - 1)
+                    old = (k + 1) % ndelay
+                    tau += (ctl[0] * (plan[0, kd_] - buf_th[i, old])
+                            + ctl[1] * (plan[1, kd_] - buf_om[i, old]))
+                f_cc = ctl[2]
+                ff = f_cc + (tau / r_flex if tau > 0.0 else 0.0)
+                fe = f_cc + (-tau / r_ext if tau < 0.0 else 0.0)
+                lf = lmtc_ref - r_flex * (th - theta_ref)
+                le = lmtc_ref + r_ext * (th - theta_ref)
+                e[0] = interp_excitation(ff, lf, inv_table, inv_grid[0], inv_grid[1], inv_grid[2])
+                e[1] = interp_excitation(fe, le, inv_table, inv_grid[0], inv_grid[1], inv_grid[2])
+            lm[0] = lmtc_ref - r_flex * (th - theta_ref)
+            lm[1] = lmtc_ref + r_ext * (th - theta_ref)
+            muscles_step_trial(i, t, dt, e, lm, rte, fmax, kse, keys, mp, g, l, n, tn, c,
+                               out_f, out_q, out_s, force)
+            if field[0] == FIELD_CONSTANT:
+                tres = -field[1] * math.tanh(om / field[2])
+            elif field[0] == FIELD_VISCOUS:
+                tres = -field[1] * om
+            else:
+                tres = 0.0
+            ctrl[0] = force[0]
+            ctrl[1] = force[1]
+            qfrc[0] = tres
+            _call_mj_step(fn_step, model_addr, addrs[i, A_DATA])
+            hist[i, CH_F_FLEX, k] = force[0]
+            hist[i, CH_F_EXT, k] = force[1]
+            hist[i, CH_E_FLEX, k] = e[0]
+            hist[i, CH_E_EXT, k] = e[1]
+            hist[i, CH_ANGLE, k] = sdata[sens[0]]
+            hist[i, CH_VEL, k] = sdata[sens[1]]
+            hist[i, CH_TORQUE, k] = sdata[sens[2]]
+            hist[i, CH_HOLD, k] = -qcon[0]
+            hist[i, CH_RESIST, k] = tres
+            if i == det_trial:
+                for m in range(nm):
+                    for u in range(rte.shape[1]):
+                        det_f[k, m, u] = out_f[i, m, u]
+                        det_q[k, m, u] = out_q[i, m, u]
+                        det_s[k, m, u] = out_s[i, m, u]
+            # numerical guards: stop this trial at the first bad state
+            s = force[0] + force[1] + qpos[0] + qvel[0]
+            if not math.isfinite(s):
+                err[i, 0] = ERR_NONFINITE
+                err[i, 1] = k
+                err[i, 2] = s
+                break
+            if qpos[0] < q_lo or qpos[0] > q_hi:
+                err[i, 0] = ERR_RANGE
+                err[i, 1] = k
+                err[i, 2] = qpos[0]
+                break
+
+
+# ========================================================================================
+# Static equilibrium (initial state, and the controller's inverse model)
+# ========================================================================================
+@jit
+def _equilibrium_residual(lce, lmtc, gamma, fmax, kse, mp):
+    lse = lmtc - lce - mp[P_SLACK]
+    fse = kse * lse * lse if lse > 0.0 else 0.0
+    return fse - active_state(gamma, lce, mp) * fmax * force_length(lce, mp)
+
+
+@pjit
+def equilibrium_lce(lmtc, gamma, fmax, kse, mp, out):
+    """CE length (m) at which a unit with Ca2+ concentration gamma is in static
+    equilibrium (F_se = q Fmax F_isom, so dlce/dt = 0), by bisection to machine
+    precision.  All arguments flat arrays of one length (fmax, kse per unit).
+
+    The residual F_se - q Fmax F_isom is negative at lce = l_mtc - lse_slack (slack
+    tendon) and positive where the tendon is stretched by more than Fmax can hold,
+    so a root lies between."""
+    for i in prange(lmtc.shape[0]):
+        hi = lmtc[i] - mp[P_SLACK]
+        lo = hi - 2.0 * math.sqrt(fmax[i] / kse[i]) - 1e-9
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            if mid == lo or mid == hi:
+                break
+            if _equilibrium_residual(mid, lmtc[i], gamma[i], fmax[i], kse[i], mp) > 0.0:
+                lo = mid
+            else:
+                hi = mid
+        out[i] = 0.5 * (lo + hi)
+
+
+def static_force(excitation, lmtc, params: ModelParams) -> np.ndarray:
+    """Noise-free static muscle force (N): every recruited unit held at its mean
+    stimulation nFR = FR/FR_max/2 and in equilibrium.  excitation and lmtc broadcast;
+    returns their broadcast shape.  The movement controller's internal model."""
+    from .pool import firing_rate
+
+    e, lm = np.broadcast_arrays(np.asarray(excitation, float), np.asarray(lmtc, float))
+    rte, fmax, kse = (a[0] for a in unit_constants(params, 1))
+    mp = pack_params(params)
+    fr = firing_rate(e[..., None], rte, params.pool)
+    gamma = params.muscle.c_mol_l * 0.5 * fr / params.pool.max_rate_pps
+    shape = gamma.shape
+    lmf = np.broadcast_to(lm[..., None], shape).ravel().copy()
+    fm = np.broadcast_to(fmax, shape).ravel().copy()
+    ks = np.broadcast_to(kse, shape).ravel().copy()
+    lce = np.empty(lmf.size)
+    equilibrium_lce(lmf, gamma.ravel().copy(), fm, ks, mp, lce)
+    lse = np.maximum(lmf - lce - params.muscle.lse_slack_m, 0.0)
+    return (ks * lse * lse).reshape(shape).sum(axis=-1)
+
+
+@pjit
+def first_uniforms(keys, out):
+    """Draw 0 of each stream (flat uint64 keys): the first-discharge phases."""
+    for i in prange(keys.shape[0]):
+        out[i] = uniform01(keys[i], np.uint64(0))

@@ -1,0 +1,188 @@
+"""Model parameters: frozen dataclasses in SI units, each value with its source.
+
+Sources are the paper (`shared/seed`, "A Neuromuscular Elbow Model for Analysis of
+Force and Movement Variability in Slow Movements") or MODEL.md's restatement of it.
+Where MODEL.md says "decide", the decision is named here and marked DECISION, with
+the reason.  Vary a parameter with ``dataclasses.replace``; ``__post_init__``
+rejects values outside the range where the equations hold.
+
+The body (mass, inertia, moment arm, time step, range of motion) is not here: it
+lives in the MJCF (``neuroelbow/mjcf/forearm.xml``) and is read from the compiled
+MuJoCo model, one source of truth (see :mod:`neuroelbow.plant`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field, fields
+
+__all__ = [
+    "PoolParams",
+    "MuscleParams",
+    "PlantParams",
+    "ModelParams",
+    "ParameterError",
+    "describe",
+]
+
+
+class ParameterError(ValueError):
+    """A parameter value outside its allowed range; the message names it."""
+
+
+def _check(name: str, value: float, lo: float, hi: float, *, lo_open=False, hi_open=False):
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        raise ParameterError(f"{name}={value!r} is not a finite number")
+    bad_lo = value <= lo if lo_open else value < lo
+    bad_hi = value >= hi if hi_open else value > hi
+    if bad_lo or bad_hi:
+        lb = "(" if lo_open else "["
+        hb = ")" if hi_open else "]"
+        raise ParameterError(f"{name}={value!r} is outside the allowed range {lb}{lo:g}, {hi:g}{hb}")
+
+
+def _meta(unit: str, source: str, lo: float, hi: float, lo_open=False, hi_open=False):
+    return dict(unit=unit, source=source, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open)
+
+
+class _Validated:
+    def __post_init__(self):
+        for f in fields(self):
+            m = f.metadata
+            if "lo" in m:
+                _check(f.name, getattr(self, f.name), m["lo"], m["hi"],
+                       lo_open=m["lo_open"], hi_open=m["hi_open"])
+        self._extra_checks()
+
+    def _extra_checks(self):
+        pass
+
+
+@dataclass(frozen=True)
+class PoolParams(_Validated):
+    """Motor-unit pool: recruitment, rate coding and discharge noise (MODEL.md section 2)."""
+
+    n_units: int = field(default=60, metadata=_meta("", "paper eq. 7: n = 60", 1, 1000))
+    recruitment_range: float = field(default=75.0, metadata=_meta("", "paper eq. 7: RR = 75", 1, 1e4, lo_open=True))
+    force_range: float = field(default=108.1, metadata=_meta("", "paper eq. 9: RF = 108.1", 1, 1e5, lo_open=True))
+    total_fmax_n: float = field(default=2000.0, metadata=_meta("N", "paper: sum of Fmax = 2000 N", 0, 1e5, lo_open=True))
+    rate_gain_pps: float = field(default=1.36, metadata=_meta("pps per unit E", "paper eq. 8: g = 1.36", 0, 100, lo_open=True))
+    min_rate_pps: float = field(default=8.0, metadata=_meta("pps", "paper eq. 8: mfr = 8 pps", 0, 100, lo_open=True))
+    max_rate_pps: float = field(default=41.6, metadata=_meta("pps", "paper: FR saturates at 41.6 pps", 0, 500, lo_open=True))
+    isi_cv: float = field(default=0.2, metadata=_meta("", "paper: Gaussian ISI noise with CV 0.2", 0, 0.5))
+    refractory_s: float = field(default=0.005, metadata=_meta(
+        "s",
+        "DECISION (MODEL.md s.2 'non-positive or tiny draw'): an ISI draw shorter than this "
+        "is floored to it. 5 ms is a motoneuron's absolute refractory period order; at "
+        "41.6 pps it needs xi < -3.96 (p = 4e-5 per discharge), so the CV stays 0.2.",
+        0.0005, 0.02))
+
+    def _extra_checks(self):
+        if not isinstance(self.n_units, int) or isinstance(self.n_units, bool):
+            raise ParameterError(f"n_units={self.n_units!r} must be an integer")
+        if self.max_rate_pps < self.min_rate_pps:
+            raise ParameterError(
+                f"max_rate_pps={self.max_rate_pps!r} must be >= min_rate_pps={self.min_rate_pps!r}")
+
+
+@dataclass(frozen=True)
+class MuscleParams(_Validated):
+    """Hill-type activation and contraction of each motor unit (MODEL.md section 3)."""
+
+    c_mol_l: float = field(default=1.373e-4, metadata=_meta("mol/l", "paper eq. 1: c = 0.1373e-3", 0, 1, lo_open=True))
+    tau_act_s: float = field(default=0.089, metadata=_meta("s", "paper eq. 1: tau_act = 89 ms", 0.002, 10))
+    tau_rel_s: float = field(default=0.178, metadata=_meta("s", "paper eq. 1: tau_rel = 178 ms", 0.002, 10))
+    q0: float = field(default=0.005, metadata=_meta("", "paper eq. 2: q0 = 0.005", 0, 1, lo_open=True, hi_open=True))
+    G_l_mol: float = field(default=52700.0, metadata=_meta("l/mol", "paper eq. 2: G = 52700", 0, 1e9, lo_open=True))
+    lam: float = field(default=2.9, metadata=_meta("", "paper eq. 2: lambda = 2.9", 1, 100, lo_open=True))
+    lse_slack_m: float = field(default=0.170, metadata=_meta("m", "paper eq. 3: lse_slack = 0.170 m", 0, 10, lo_open=True))
+    tendon_strain_at_fmax: float = field(default=0.0333, metadata=_meta(
+        "", "paper: kse set at an elongation of 0.0333 lse_slack", 0, 0.5, lo_open=True))
+    lce_opt_m: float = field(default=0.136, metadata=_meta("m", "paper eq. 4: lce_opt = 0.136 m", 0, 10, lo_open=True))
+    width: float = field(default=0.56, metadata=_meta("", "paper eq. 4: w = 0.56", 0, 5, lo_open=True))
+    a_rel: float = field(default=0.41, metadata=_meta("", "paper eq. 5: A_rel = 0.41", 0, 10, lo_open=True))
+    b_rel_per_s: float = field(default=5.2, metadata=_meta("1/s", "paper eq. 5: B_rel = 5.2", 0, 100, lo_open=True))
+    f_ecc: float = field(default=1.5, metadata=_meta("", "paper eq. 6: F_ecc = 1.5", 1, 10, lo_open=True))
+    sigma: float = field(default=2.0, metadata=_meta("", "paper eq. 6: sigma = 2", 0, 100, lo_open=True))
+    f_lin_frac: float = field(default=0.95, metadata=_meta(
+        "",
+        "DECISION (MODEL.md s.3 linear eccentric condition): beyond F_isom + f_lin_frac "
+        "(F_ecc - 1) F_isom the eccentric hyperbola is continued along its tangent, so "
+        "velocity stays finite and C1. 0.95 keeps 95 % of the published curve.",
+        0, 1, lo_open=True, hi_open=True))
+    l_mtc_ref_m: float = field(default=0.312, metadata=_meta(
+        "m", "paper eq. 3: l_mtc = 0.312 m (isometric; at theta_ref when moving)", 0, 10, lo_open=True))
+
+
+@dataclass(frozen=True)
+class PlantParams(_Validated):
+    """How the muscles attach to the MJCF forearm (MODEL.md sections 3 and 5)."""
+
+    theta_ref_deg: float = field(default=90.0, metadata=_meta(
+        "deg",
+        "DECISION (MODEL.md s.3): the elbow angle at which l_mtc = l_mtc_ref. 90 deg of "
+        "flexion, where the paper's isometric data and most moment-arm data are taken.",
+        0, 145))
+    hold_angle_deg: float = field(default=90.0, metadata=_meta(
+        "deg", "isometric hold angle; 90 deg = theta_ref gives the paper's l_mtc = 0.312 m", 0, 145))
+    vertical_plane: bool = field(default=False, metadata=dict(
+        unit="", source="MODEL.md s.5: horizontal plane by default (gravity does not load "
+        "the joint); True points gravity along the forearm's hanging direction"))
+
+
+@dataclass(frozen=True)
+class ModelParams:
+    """Everything a run needs besides the MJCF: one pool and one muscle law for both
+    muscles (the paper uses an equivalent pair), and the plant attachment."""
+
+    pool: PoolParams = PoolParams()
+    muscle: MuscleParams = MuscleParams()
+    plant: PlantParams = PlantParams()
+
+    def to_dict(self) -> dict:
+        return {g: dataclasses.asdict(getattr(self, g)) for g in ("pool", "muscle", "plant")}
+
+    @classmethod
+    def from_dict(cls, data: dict, base: "ModelParams | None" = None) -> "ModelParams":
+        """Overrides by group and name, e.g. ``{"muscle": {"tau_act_s": 0.05}}``.
+        Unknown groups or names are rejected by name."""
+        base = base or cls()
+        groups = {}
+        for g, values in data.items():
+            if g not in ("pool", "muscle", "plant"):
+                raise ParameterError(f"unknown parameter group {g!r}; allowed: pool, muscle, plant")
+            if not isinstance(values, dict):
+                raise ParameterError(f"parameter group {g!r} must be a table of name = value")
+            cur = getattr(base, g)
+            known = {f.name: f for f in fields(cur)}
+            for k, v in values.items():
+                if k not in known:
+                    raise ParameterError(
+                        f"unknown parameter {g}.{k}; run `neuroelbow params` for the names")
+                want = type(getattr(cur, k))
+                if want is bool and not isinstance(v, bool):
+                    raise ParameterError(f"{g}.{k}={v!r} must be true or false")
+                if want is int and not (isinstance(v, int) and not isinstance(v, bool)):
+                    raise ParameterError(f"{g}.{k}={v!r} must be an integer")
+                if want is float and isinstance(v, int) and not isinstance(v, bool):
+                    values = {**values, k: float(v)}
+            try:
+                groups[g] = dataclasses.replace(cur, **values)
+            except ParameterError as e:
+                raise ParameterError(f"{g}.{e}") from None
+            except TypeError as e:  # wrong value types reaching arithmetic
+                raise ParameterError(f"{g}: {e}") from None
+        return dataclasses.replace(base, **groups)
+
+
+def describe(params: ModelParams | None = None) -> list[tuple[str, object, str, str]]:
+    """Rows (name, value, unit, source) for every parameter, in declaration order."""
+    params = params or ModelParams()
+    rows = []
+    for g in ("pool", "muscle", "plant"):
+        obj = getattr(params, g)
+        for f in fields(obj):
+            rows.append((f"{g}.{f.name}", getattr(obj, f.name), f.metadata.get("unit", ""),
+                         f.metadata.get("source", "")))
+    return rows

@@ -1,0 +1,147 @@
+"""Plain-NumPy twin of the kernels, and the straightforward implementation.
+
+The twin re-derives every equation in NumPy, vectorised over units, independently
+of :mod:`neuroelbow.kernels`, including the counter-based random numbers; the
+tests check that both give the same trajectories.  :func:`run_isometric_straightforward`
+is the slow reference of the benchmark: a Python loop per trial and per step,
+NumPy over units, and ``mujoco.mj_step`` per step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from .params import ModelParams
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+
+
+def splitmix64(x: np.ndarray) -> np.ndarray:
+    z = np.asarray(x, dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        z = (z ^ (z >> np.uint64(30))) * _M1
+        z = (z ^ (z >> np.uint64(27))) * _M2
+    return z ^ (z >> np.uint64(31))
+
+
+def uniform01(key, counter):
+    with np.errstate(over="ignore"):
+        z = splitmix64(np.asarray(key, np.uint64) + np.asarray(counter, np.uint64) * _GOLDEN)
+    return ((z >> np.uint64(11)).astype(np.float64) + 1.0) * 2.0 ** -53
+
+
+def std_normal(key, counter):
+    c = np.asarray(counter, np.uint64)
+    u1 = uniform01(key, np.uint64(2) * c)
+    u2 = uniform01(key, np.uint64(2) * c + np.uint64(1))
+    return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
+
+
+def force_length(lce, p: ModelParams):
+    m = p.muscle
+    return np.maximum(1.0 - ((lce / m.lce_opt_m - 1.0) / m.width) ** 2, 1e-5)
+
+
+def active_state(gamma, lce, p: ModelParams):
+    m = p.muscle
+    rho = m.G_l_mol * lce * (m.lam - 1.0) / (m.lam * m.lce_opt_m - lce)
+    rg = rho * gamma
+    rg3 = rg * rg * rg
+    return (m.q0 + rg3) / (1.0 + rg3)
+
+
+def ce_velocity(f, q, fiso, lce, p: ModelParams):
+    """Force-velocity as MODEL.md restates it, vectorised (m/s, negative = shortening)."""
+    m = p.muscle
+    lopt = m.lce_opt_m
+    f, q, fiso, lce = np.broadcast_arrays(*(np.asarray(a, float) for a in (f, q, fiso, lce)))
+    vscale = np.minimum(1.0, 3.333 * q) * m.b_rel_per_s
+    vshape = np.where(lce >= lopt, m.a_rel * fiso, m.a_rel)
+    conc = -vscale * lopt * ((fiso + vshape) / (f + vshape) - 1.0)
+    a = (1.0 - m.f_ecc) * fiso
+    p1 = -vscale * a * a / (m.sigma * (fiso + vshape))
+    p2 = -m.f_ecc * fiso
+    p3 = -p1 / (fiso + p2)
+    flin = fiso * (1.0 + m.f_lin_frac * (m.f_ecc - 1.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ecc = lopt * (p1 / (f + p2) + p3)
+        d = flin + p2
+        lin = lopt * (p1 / d + p3 - p1 / (d * d) * (f - flin))
+    return np.where(f <= fiso, conc, np.where(f <= flin, ecc, lin))
+
+
+class Twin:
+    """NumPy twin of kernels.muscles_step_trial over arrays of any leading shape."""
+
+    def __init__(self, p: ModelParams, rte, fmax, kse, keys):
+        self.p, self.rte, self.fmax, self.kse, self.keys = p, rte, fmax, kse, keys
+
+    def step(self, t, dt, e, lmtc, g, l, n, tn, c):
+        """e, lmtc broadcast against the unit arrays (add a trailing unit axis).
+        Updates g, l, n, tn, c in place; returns (fse, q, spiked)."""
+        p, pool, mus = self.p, self.p.pool, self.p.muscle
+        rec = e >= self.rte
+        fr = np.where(rec, np.minimum(pool.rate_gain_pps * (e - self.rte) + pool.min_rate_pps,
+                                      pool.max_rate_pps), 1.0)
+        new = rec & np.isinf(tn)
+        if new.any():
+            tn[new] = t + uniform01(self.keys[new], c[new]) / fr[new]
+            c[new] += np.uint64(1)
+            n[new] = 0.0
+        spiked = np.zeros(tn.shape, dtype=np.uint8)
+        while True:
+            fire = rec & (tn < t + dt)
+            if not fire.any():
+                break
+            xi = std_normal(self.keys[fire], c[fire])
+            c[fire] += np.uint64(1)
+            isi = np.maximum((1.0 + pool.isi_cv * xi) / fr[fire], pool.refractory_s)
+            n[fire] = 0.5 / (isi * pool.max_rate_pps)
+            tn[fire] += isi
+            spiked[fire] = 1
+        tn[~rec] = np.inf
+        n[~rec] = 0.0
+        lse = lmtc - l - mus.lse_slack_m
+        fse = np.where(lse > 0, self.kse * lse * lse, 0.0)
+        fiso = force_length(l, p)
+        q = active_state(g, l, p)
+        v = ce_velocity(fse / (q * self.fmax), q, fiso, l, p)
+        cn = mus.c_mol_l * n
+        tau = np.where(cn >= g, mus.tau_act_s, mus.tau_rel_s)
+        g += dt * (cn - g) / tau
+        l += dt * v
+        return fse, q, spiked
+
+
+def run_isometric_straightforward(params: ModelParams, plant, keys, excitation, nsteps):
+    """The slow reference: for each trial, for each step, the NumPy twin over its units
+    and one mujoco.mj_step.  Returns the flexor force (T, nsteps) in N."""
+    from .engine import build_state
+    from . import kernels as K
+
+    T = keys.shape[0]
+    e_all = np.broadcast_to(np.asarray(excitation, float), (T, 2))
+    st, (rte, fmax, kse), _ = build_state(params, keys, e_all, np.full((T, 2), params.muscle.l_mtc_ref_m))
+    r_f, r_e = plant.moment_arms_m
+    theta_ref = math.radians(params.plant.theta_ref_deg)
+    lref = params.muscle.l_mtc_ref_m
+    out = np.zeros((T, nsteps))
+    trials = plant.make_trials(T, isometric=True)
+    for i in range(T):
+        twin = Twin(params, rte, fmax, kse, keys[i])
+        d = trials.datas[i]
+        g, l, n, tn, c = st.g[i], st.l[i], st.n[i], st.tn[i], st.c[i]
+        e = e_all[i][:, None]
+        for k in range(nsteps):
+            th = d.qpos[0]
+            lm = np.array([[lref - r_f * (th - theta_ref)], [lref + r_e * (th - theta_ref)]])
+            fse, _, _ = twin.step(k * plant.dt, plant.dt, e, lm, g, l, n, tn, c)
+            d.ctrl[:] = fse.sum(axis=1)
+            mujoco.mj_step(plant.model, d)
+            out[i, k] = d.ctrl[0]
+    return out

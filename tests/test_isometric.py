@@ -1,0 +1,65 @@
+"""The isometric experiment's force statistics (MODEL.md section 4)."""
+
+import numpy as np
+import pytest
+
+from neuroelbow.isometric import MORITZ_2005_CV, IsometricProtocol, run_isometric
+
+E_GRID = [4.0, 8.0, 13.0, 21.5, 37.0, 60.0, 80.0, 100.0]
+
+
+@pytest.fixture(scope="module")
+def curve(params, plant):
+    """The paper's protocol (20 trials x 3 s, last 2 s) over a grid of excitations
+    that spans 2 to 100 %MVC."""
+    out, _ = run_isometric(params, plant, excitations=E_GRID, protocol=IsometricProtocol(), seed=11)
+    return out
+
+
+def _col(curve, key):
+    return np.array([lv[key]["mean"] for lv in curve["levels"]])
+
+
+def test_mean_force_rises_with_excitation(curve):
+    assert np.all(np.diff(_col(curve, "mean_force_n")) > 0)
+
+
+def test_force_at_full_excitation_is_saturated(params, curve):
+    """At E = 100 every unit fires at FR_max; q then saturates near 1 (rho gamma ~ 3.6,
+    q ~ 0.98), so the force is within a few % of the pool's 2000 N (here 3 %) and
+    E = 80 -> 100 adds less than 5 %."""
+    f = _col(curve, "mean_force_n")
+    assert f[-1] == pytest.approx(params.pool.total_fmax_n, rel=0.03)
+    assert curve["mvc_force_n"] == pytest.approx(f[-1], rel=0.01)
+    assert f[-1] / f[-2] < 1.05
+
+
+def test_sd_rises_with_mean_force_up_to_half_mvc(curve):
+    pct = np.array([lv["mean_force_mvc_pct"] for lv in curve["levels"]])
+    sd = _col(curve, "sd_force_n")
+    sel = pct <= 50
+    assert sel.sum() >= 5
+    assert np.all(np.diff(sd[sel]) > 0)
+
+
+def test_cv_highest_at_lowest_level_and_falls_to_20pct(curve):
+    pct = np.array([lv["mean_force_mvc_pct"] for lv in curve["levels"]])
+    cv = _col(curve, "cv_force_pct")
+    assert np.argmax(cv) == 0
+    sel = pct <= 22
+    assert np.all(np.diff(cv[sel]) < 0)
+
+
+def test_cv_at_2_to_5_pct_in_physiological_band(params, plant):
+    """The band: a factor of two either side of Moritz et al. 2005 (MODEL.md s.4:
+    CV 4.9 % at 2 %MVC, 2.6 % at 5 %MVC).  Why a factor of two: those values are
+    read off a figure of another muscle (first dorsal interosseous, not an elbow
+    flexor), and between subjects the CV of force at 2-5 %MVC in that literature
+    (Moritz 2005; Taylor et al. 2003) spans roughly half to twice its mean.  The
+    model's own uncertainty here is small by comparison: the SD across 20 trials of
+    the per-trial CV is ~0.5 %, so its mean is known to ~0.12 %."""
+    out, _ = run_isometric(params, plant, target_mvc_pct=[2, 5], protocol=IsometricProtocol(), seed=0)
+    for lv in out["levels"]:
+        ref = MORITZ_2005_CV[int(lv["target_mvc_pct"])]
+        assert lv["mean_force_mvc_pct"] == pytest.approx(lv["target_mvc_pct"], rel=0.01)
+        assert ref / 2 <= lv["cv_force_pct"]["mean"] <= ref * 2, lv

@@ -1,0 +1,138 @@
+"""Kernels against their NumPy twin, and the muscle law's analytic properties."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from neuroelbow import engine
+from neuroelbow import kernels as K
+from neuroelbow import reference as R
+
+
+def test_kernels_match_numpy_twin(params):
+    """Same initial state and the same (counter-based) noise draws: the numba kernel
+    and the NumPy twin give the same trajectory to 1e-12, with a moving l_mtc that
+    drives units through concentric and eccentric contraction, and an excitation
+    ramp that recruits and de-recruits units."""
+    T, nsteps, dt = 3, 1500, 1e-3
+    keys = engine.trial_keys(7, 0, 0, np.arange(T), 2, 60)
+    e_of = lambda k: np.array([[10.0 + 30 * np.sin(k / 300.0) ** 2, 3.0],
+                               [2.0, 40.0], [60.0 * (k < 700), 5.0]])
+    lm_of = lambda k: 0.312 + np.array([[0.004, -0.004]]) * np.sin(2 * np.pi * k / 400.0)
+    e0 = e_of(0)
+    st, (rte, fmax, kse), mp = engine.build_state(params, keys, e0, np.repeat(lm_of(0), T, 0))
+    tw = {k: getattr(st, k).copy() for k in ("g", "l", "n", "tn", "c")}
+    twin = R.Twin(params, rte[None], fmax[None], kse[None], keys)
+    force = np.zeros((T, 2))
+    for k in range(nsteps):
+        e = np.ascontiguousarray(e_of(k))
+        lm = np.ascontiguousarray(np.repeat(lm_of(k), T, 0))
+        K.step_muscles(k * dt, dt, e, lm, rte, fmax, kse, keys, mp, st.g, st.l, st.n, st.tn, st.c,
+                       st.out_f, st.out_q, st.out_s, force)
+        fse, q, spk = twin.step(k * dt, dt, e[..., None], lm[..., None], tw["g"], tw["l"], tw["n"],
+                                tw["tn"], tw["c"])
+        np.testing.assert_allclose(st.out_f, fse, rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(st.out_s, spk)
+    np.testing.assert_allclose(st.l, tw["l"], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(st.g, tw["g"], rtol=1e-12, atol=1e-20)
+    np.testing.assert_array_equal(st.c, tw["c"])
+    assert st.out_s.sum() > 0
+
+
+def _v(f, q, fiso, lce, params):
+    mp = K.pack_params(params)
+    return np.array([K.ce_velocity(x, q, fiso, lce, mp) for x in np.atleast_1d(f)])
+
+
+@pytest.mark.parametrize("q", [0.005, 0.1, 0.5, 1.0])
+@pytest.mark.parametrize("lce", [0.12, 0.136, 0.15])
+def test_force_velocity_continuous_at_zero_with_slope_ratio_sigma(params, q, lce):
+    mp = K.pack_params(params)
+    fiso = K.force_length(lce, mp)
+    h = 1e-7 * fiso
+    v0 = _v(fiso, q, fiso, lce, params)[0]
+    assert v0 == 0.0
+    slope_con = (v0 - _v(fiso - h, q, fiso, lce, params)[0]) / h  # dv/df, concentric side
+    slope_ecc = (_v(fiso + h, q, fiso, lce, params)[0] - v0) / h
+    # df/dv eccentric = sigma * df/dv concentric  <=>  dv/df ratio con/ecc = sigma
+    assert slope_con / slope_ecc == pytest.approx(params.muscle.sigma, rel=1e-5)
+
+
+@pytest.mark.parametrize("q", [0.005, 0.3, 1.0])
+def test_force_velocity_finite_and_c1_through_linear_condition(params, q):
+    m = params.muscle
+    lce = m.lce_opt_m
+    fiso = 1.0
+    flin = fiso * (1 + m.f_lin_frac * (m.f_ecc - 1))
+    h = 1e-7
+    below, at, above = _v([flin - h, flin, flin + h], q, fiso, lce, params)
+    assert np.isfinite([below, at, above]).all()
+    assert abs(above - below) < 1e-4 * abs(at)
+    s_left = (at - below) / h
+    s_right = (above - at) / h
+    assert s_right == pytest.approx(s_left, rel=1e-4)
+    # far beyond the asymptote F_ecc of the hyperbola: finite
+    big = _v([m.f_ecc * fiso, 10.0, 1e6], q, fiso, lce, params)
+    assert np.isfinite(big).all()
+
+
+def test_force_velocity_monotonic(params):
+    for q in (0.005, 0.05, 0.3, 1.0):
+        for lce in (0.10, 0.136, 0.17):
+            mp = K.pack_params(params)
+            fiso = K.force_length(lce, mp)
+            f = np.linspace(0, 3 * fiso, 3001)
+            v = _v(f, q, fiso, lce, params)
+            assert np.all(np.diff(v) > 0), (q, lce)
+
+
+def test_twin_force_velocity_matches_kernel(params):
+    f = np.linspace(0, 2, 101)
+    for q, lce in ((0.01, 0.13), (0.8, 0.14)):
+        mp = K.pack_params(params)
+        fiso = K.force_length(lce, mp)
+        np.testing.assert_allclose(R.ce_velocity(f, q, fiso, lce, params), _v(f, q, fiso, lce, params),
+                                   rtol=1e-13, atol=1e-15)
+
+
+def test_static_equilibrium_without_noise(params):
+    """Constant stimulation (ISI CV 0: every ISI = 1/FR, nFR constant), started far
+    from equilibrium (at rest, E = 0): the unit settles at F = q Fmax F_isom and its
+    CE velocity goes to 0."""
+    p = dataclasses.replace(params, pool=dataclasses.replace(params.pool, isi_cv=0.0))
+    keys = engine.trial_keys(0, 0, 0, [0], 2, 60)
+    lm = np.full((1, 2), 0.312)
+    st, (rte, fmax, kse), mp = engine.build_state(p, keys, np.zeros((1, 2)), lm)
+    e = np.array([[30.0, 0.0]])
+    force = np.zeros((1, 2))
+    for k in range(6000):
+        K.step_muscles(k * 1e-3, 1e-3, e, lm, rte, fmax, kse, keys, mp, st.g, st.l, st.n, st.tn, st.c,
+                       st.out_f, st.out_q, st.out_s, force)
+    recruited = np.flatnonzero(rte[0] <= 30.0)
+    for u in (recruited[0], recruited[-1], 59):
+        lce = st.l[0, 0, u]
+        q = K.active_state(st.g[0, 0, u], lce, mp)
+        fiso = K.force_length(lce, mp)
+        lse = 0.312 - lce - 0.170
+        fse = kse[0, u] * lse ** 2
+        assert fse == pytest.approx(q * fmax[0, u] * fiso, rel=1e-6)
+        v = K.ce_velocity(fse / (q * fmax[0, u]), q, fiso, lce, mp)
+        assert abs(v) < 1e-7 * 0.136  # < 1e-7 optimal lengths per second
+    # recruited units' Ca2+ reached c * nFR
+    assert st.g[0, 0, recruited[0]] == pytest.approx(p.muscle.c_mol_l * st.n[0, 0, recruited[0]], rel=1e-6)
+
+
+def test_initial_state_is_at_equilibrium(params):
+    """build_state places each unit where dlce/dt = 0 for its mean stimulation."""
+    keys = engine.trial_keys(0, 0, 0, [0, 1], 2, 60)
+    lm = np.full((2, 2), 0.312)
+    st, (rte, fmax, kse), mp = engine.build_state(params, keys, np.array([[20.0, 0], [60, 5]]), lm)
+    for i in range(2):
+        for m in range(2):
+            for u in (0, 30, 59):
+                lce = st.l[i, m, u]
+                q = K.active_state(st.g[i, m, u], lce, mp)
+                lse = 0.312 - lce - 0.170
+                f = kse[m, u] * lse * lse / (q * fmax[m, u])
+                assert abs(K.ce_velocity(f, q, K.force_length(lce, mp), lce, mp)) < 1e-9

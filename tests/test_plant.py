@@ -1,0 +1,74 @@
+"""The MJCF and the MuJoCo coupling."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from neuroelbow import engine
+from neuroelbow.plant import NAMES, MJCFError, Plant, default_mjcf_path
+
+from conftest import keys_for
+
+
+def test_mjcf_compiles_with_names_and_1ms_timestep(plant):
+    m = plant.model
+    assert m.opt.timestep == 0.001
+    for kind, names in NAMES.items():
+        for n in names:
+            assert mujoco.mj_name2id(m, getattr(mujoco.mjtObj, f"mjOBJ_{kind.upper()}"), n) >= 0
+    # every element is named
+    for kind, count in (("BODY", m.nbody), ("JOINT", m.njnt), ("GEOM", m.ngeom), ("ACTUATOR", m.nu),
+                        ("SENSOR", m.nsensor), ("EQUALITY", m.neq), ("SITE", m.nsite)):
+        for i in range(1 if kind == "BODY" else 0, count):
+            assert mujoco.mj_id2name(m, getattr(mujoco.mjtObj, f"mjOBJ_{kind}"), i), (kind, i)
+    # anthropometry (MODEL.md s.5): 1.6 kg, COM 0.17 m, 0.075 kg m^2 about the elbow
+    b = m.body("forearm")
+    assert b.mass[0] == pytest.approx(1.6)
+    assert np.linalg.norm(b.ipos) == pytest.approx(0.17)
+    assert plant.inertia_kg_m2 == pytest.approx(0.075, rel=1e-3)
+    assert plant.moment_arms_m == (pytest.approx(0.04), pytest.approx(0.04))
+
+
+def test_isometric_hold_and_torque(params, plant):
+    """E = 50 for 3 s with the joint held: it stays within 1e-4 rad, and MuJoCo's
+    joint-torque sensor and the constraint's holding torque both equal
+    r (F_flexor - F_extensor) within 0.1 %."""
+    res = engine.run(params, plant, keys_for(2), 3000, excitation=np.array([[50.0, 0.0]]))
+    ang = res.channel("angle_rad")
+    assert np.max(np.abs(ang - math.pi / 2)) < 1e-4
+    r = plant.moment_arms_m[0]
+    expect = r * (res.channel("flexor_force_n") - res.channel("extensor_force_n"))
+    np.testing.assert_allclose(res.channel("joint_torque_nm"), expect, rtol=1e-3)
+    k = slice(1000, None)  # the hold is a soft constraint: compare the statics
+    np.testing.assert_allclose(res.channel("holding_torque_nm")[:, k].mean(1), expect[:, k].mean(1), rtol=1e-3)
+
+
+def test_free_joint_positive_flexor_force_flexes(plant):
+    d = mujoco.MjData(plant.model)
+    d.qpos[0] = 1.0
+    for _ in range(200):
+        d.ctrl[:] = (100.0, 0.0)
+        mujoco.mj_step(plant.model, d)
+    assert d.qpos[0] > 1.0 + 0.1 and d.qvel[0] > 0
+    d2 = mujoco.MjData(plant.model)
+    d2.qpos[0] = 1.0
+    for _ in range(200):
+        d2.ctrl[:] = (0.0, 100.0)
+        mujoco.mj_step(plant.model, d2)
+    assert d2.qpos[0] < 1.0 - 0.1
+
+
+def test_bad_mjcf_is_rejected(tmp_path):
+    with pytest.raises(MJCFError, match="does not exist"):
+        Plant.load(path=tmp_path / "nope.xml")
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<mujoco><worldbody><body><joint name='x'/></body></worldbody></mujoco>")
+    with pytest.raises(MJCFError):
+        Plant.load(path=bad)
+    text = default_mjcf_path().read_text().replace('name="flexor"', 'name="biceps"')
+    renamed = tmp_path / "renamed.xml"
+    renamed.write_text(text)
+    with pytest.raises(MJCFError, match="actuator named 'flexor'"):
+        Plant.load(path=renamed)

@@ -1,0 +1,58 @@
+"""Figures (matplotlib, headless Agg backend)."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from neuroelbow.isometric import MORITZ_2005_CV  # noqa: E402
+
+
+def _save_atomic(fig, path):
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=130, format="png")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        plt.close(fig)
+
+
+def plot_fig3(result: dict, path) -> None:
+    """The paper's Fig. 3: SD (a) and CV (b) of force vs mean force, mean +- SD across
+    trials, with Moritz et al. 2005's CV overlaid (MODEL.md section 4)."""
+    mvc = result["mvc_force_n"]
+    lv = result["levels"]
+    mean_pct = [x["mean_force_mvc_pct"] for x in lv]
+    xerr = [100 * x["mean_force_n"]["sd"] / mvc for x in lv]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4.2))
+    a.errorbar(mean_pct, [x["sd_force_n"]["mean"] for x in lv], yerr=[x["sd_force_n"]["sd"] for x in lv],
+               xerr=xerr, fmt="o-", capsize=3, label="model")
+    a.set_xlabel("mean force (% MVC)")
+    a.set_ylabel("SD of force (N)")
+    a.set_title("(a) SD of force")
+    b.errorbar(mean_pct, [x["cv_force_pct"]["mean"] for x in lv], yerr=[x["cv_force_pct"]["sd"] for x in lv],
+               xerr=xerr, fmt="o-", capsize=3, label="model")
+    b.plot(list(MORITZ_2005_CV), list(MORITZ_2005_CV.values()), "s--", color="0.3",
+           label="Moritz et al. 2005 (FDI)")
+    b.set_xlabel("mean force (% MVC)")
+    b.set_ylabel("CV of force (%)")
+    b.set_title("(b) CV of force")
+    b.legend()
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+        ax.set_xlim(left=0)
+        ax.set_ylim(bottom=0)
+    fig.suptitle(f"Isometric force variability: {result['trials']} trials x {result['duration_s']:g} s, "
+                 f"last {result['duration_s'] - result['discard_s']:g} s used; MVC = {mvc:.0f} N")
+    fig.tight_layout()
+    _save_atomic(fig, path)
