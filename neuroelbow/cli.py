@@ -163,6 +163,17 @@ def cmd_demo(args) -> int:
     out["params"] = params.to_dict()
     _print_isometric(out)
     written = [write_json_atomic(outdir / "isometric.json", out)]
+    from .movement import Controller, Field, FlexionPlan, run_flexion
+
+    print("\nslow flexion 40 -> 80 deg at 5 deg/s against 1 N m constant resistance, 10 trials")
+    r, per, _ = run_flexion(params, plant, FlexionPlan(speed_deg_s=5.0), Controller(), Field("constant", 1.0),
+                            trials=10, seed=0)
+    print(FLEX_HEADER)
+    _print_flex(5.0, 1.0, "constant", r)
+    written.append(write_json_atomic(outdir / "flex.json", {
+        "scenario": "flex", "seed": 0, "trials": 10, "speed_deg_s": 5.0, "amplitude_deg": 40.0,
+        "resistance_nm": 1.0, "field": "constant", "feedback": True, "results": r, "per_trial": per,
+        "version": __version__, "params": params.to_dict()}))
     from viz.plots import plot_fig3
 
     plot_fig3(out, outdir / "fig3.png")
@@ -170,6 +181,133 @@ def cmd_demo(args) -> int:
     print(f"\ndone in {time.perf_counter() - t0:.1f} s; outputs:")
     for w in written:
         print(f"  {w.resolve()}")
+    return 0
+
+
+def _flex_setup(args):
+    from .movement import Controller, Field, FlexionPlan
+
+    if args.field not in ("none", "constant", "viscous"):
+        raise UsageError(f"--field {args.field!r} is unknown; allowed: constant, viscous, none")
+    if args.feedback not in ("on", "off"):
+        raise UsageError(f"--feedback {args.feedback!r} must be on or off")
+    plan_kw = dict(start_deg=_number(args.start, "--start"), amplitude_deg=_number(args.amplitude, "--amplitude"))
+    cc = _number(args.cocontraction, "--cocontraction", lo=0.0)
+    if cc >= 100:
+        raise UsageError(f"--cocontraction {args.cocontraction!r} %MVC must be < 100")
+    ctl = Controller(cocontraction_pct_mvc=cc, feedback=args.feedback == "on")
+    return plan_kw, ctl, FlexionPlan, Field
+
+
+def _print_flex(speed, res_nm, field, r):
+    print(f"{speed:8.2f} {res_nm:8.2f} {field:>9} "
+          f"{r['cv_speed_pct']['mean']:7.2f} +- {r['cv_speed_pct']['sd']:5.2f} "
+          f"{r['mean_speed_deg_s']['mean']:7.2f} {r['speed_peaks_per_s']['mean']:6.2f} "
+          f"{r['sparc']['mean']:7.2f} {r['ldlj']['mean']:7.2f} {r['final_angle_error_deg']['mean']:7.2f} "
+          f"{r['mean_flexor_force_n']['mean']:8.1f} {r['mean_flexor_mvc_pct']['mean']:6.2f}")
+
+
+FLEX_HEADER = (f"{'speed':>8} {'resist':>8} {'field':>9} {'CV speed (%)':>15} {'speed':>7} {'pk/s':>6} "
+               f"{'SPARC':>7} {'LDLJ':>7} {'err':>7} {'F_flex':>8} {'%MVC':>6}\n"
+               f"{'(deg/s)':>8} {'(N m)':>8} {'':>9} {'mean +- SD':>15} {'(deg/s)':>7} {'':>6} "
+               f"{'':>7} {'':>7} {'(deg)':>7} {'(N)':>8} {'':>6}")
+
+
+def cmd_flex(args) -> int:
+    from .io import write_json_atomic
+    from .movement import run_flexion
+
+    plan_kw, ctl, FlexionPlan, Field = _flex_setup(args)
+    speed = _number(args.speed, "--speed", lo=0.0, lo_open=True)
+    level = _number(args.resistance, "--resistance", lo=0.0)
+    trials = _positive_int(args.trials, "--trials")
+    seed = _seed(args.seed)
+    jpath = _out_path(args.json, "--json")
+    params, plant = _load_model(args)
+    plan = FlexionPlan(speed_deg_s=speed, **plan_kw)
+    field = Field(args.field, level)
+    t0 = time.perf_counter()
+    r, per, _ = run_flexion(params, plant, plan, ctl, field, trials=trials, seed=seed)
+    print(f"slow flexion: {plan.start_deg:g} -> {plan.start_deg + plan.amplitude_deg:g} deg at "
+          f"{speed:g} deg/s, {trials} trials ({plan.duration_s:.1f} s each), feedback {args.feedback}, "
+          f"co-contraction {ctl.cocontraction_pct_mvc:g} %MVC; measures over the last 3 s at constant speed")
+    print(FLEX_HEADER)
+    _print_flex(speed, level, args.field, r)
+    out = {"scenario": "flex", "seed": seed, "trials": trials, "speed_deg_s": speed,
+           "amplitude_deg": plan.amplitude_deg, "start_deg": plan.start_deg, "resistance_nm": level,
+           "field": args.field, "feedback": args.feedback == "on",
+           "cocontraction_pct_mvc": ctl.cocontraction_pct_mvc, "results": r, "per_trial": per,
+           "wall_time_s": time.perf_counter() - t0, "version": __version__, "params": params.to_dict()}
+    if jpath:
+        write_json_atomic(jpath, out)
+        print(f"wrote {jpath}")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from .io import write_json_atomic
+    from .movement import run_flexion
+
+    plan_kw, ctl, FlexionPlan, Field = _flex_setup(args)
+    speeds = _float_list(args.speeds, "--speeds", lo=0.0, lo_open=True)
+    levels = _float_list(args.resistances, "--resistances", lo=0.0)
+    trials = _positive_int(args.trials, "--trials")
+    seed = _seed(args.seed)
+    jpath = _out_path(args.json, "--json")
+    ppath = _out_path(args.plot, "--plot")
+    params, plant = _load_model(args)
+    plans = [FlexionPlan(speed_deg_s=s, **plan_kw) for s in speeds]
+    for p in plans:
+        p.validate(plant)
+    conds = [(i, j) for i in range(len(speeds)) for j in range(len(levels))]
+    total_sim = sum(plans[i].duration_s for i, _ in conds)
+    done_sim = 0.0
+    t0 = time.perf_counter()
+    conditions = []
+    partial = False
+    try:
+        for n, (i, j) in enumerate(conds):
+            r, _, _ = run_flexion(params, plant, plans[i], ctl, Field(args.field, levels[j]), trials=trials,
+                                  seed=seed, condition=n)
+            conditions.append({"speed_deg_s": speeds[i], "resistance_nm": levels[j], "results": r})
+            done_sim += plans[i].duration_s
+            el = time.perf_counter() - t0
+            left = el / done_sim * (total_sim - done_sim)
+            _log(f"sweep: {n + 1}/{len(conds)} conditions ({speeds[i]:g} deg/s, {levels[j]:g} N m) "
+                 f"done, {el:.0f} s elapsed, ~{left:.0f} s left")
+    except KeyboardInterrupt:
+        partial = True
+        _log(f"sweep: interrupted after {len(conditions)} of {len(conds)} conditions; writing those")
+    print(FLEX_HEADER)
+    for c in conditions:
+        _print_flex(c["speed_deg_s"], c["resistance_nm"], args.field, c["results"])
+    out = {"scenario": "sweep", "seed": seed, "trials": trials, "speeds_deg_s": speeds,
+           "resistances_nm": levels, "field": args.field, "feedback": args.feedback == "on",
+           "amplitude_deg": plan_kw["amplitude_deg"], "start_deg": plan_kw["start_deg"],
+           "cocontraction_pct_mvc": ctl.cocontraction_pct_mvc, "partial": partial,
+           "conditions": conditions, "wall_time_s": time.perf_counter() - t0, "version": __version__,
+           "params": params.to_dict()}
+    if jpath:
+        write_json_atomic(jpath, out)
+        print(f"wrote {jpath}")
+    if ppath and conditions:
+        from viz.plots import plot_sweep
+
+        plot_sweep(out, ppath)
+        print(f"wrote {ppath}")
+    return 130 if partial else 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import run_bench
+    from .io import write_json_atomic
+
+    jpath = _out_path(args.json, "--json")
+    out = run_bench(log=print, cold=not args.no_cold)
+    out["version"] = __version__
+    if jpath:
+        write_json_atomic(jpath, out)
+        print(f"wrote {jpath}")
     return 0
 
 
@@ -202,6 +340,34 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="the main job: isometric Fig. 3 at low force, headless")
     demo.add_argument("--out", default="neuroelbow-demo", help="output directory (default ./neuroelbow-demo)")
     demo.set_defaults(func=cmd_demo)
+
+    def flex_common(sp):
+        sp.add_argument("--amplitude", default="40", help="flexion amplitude in deg (default 40)")
+        sp.add_argument("--start", default="40", help="start angle in deg of flexion (default 40)")
+        sp.add_argument("--field", default="constant", help="resistive field: constant|viscous|none (default constant)")
+        sp.add_argument("--cocontraction", default="2", help="co-contraction in %%MVC (default 2)")
+        sp.add_argument("--feedback", default="on", help="delayed feedback on|off (default on)")
+        sp.add_argument("--trials", default="10", help="trials per condition (default 10)")
+        sp.add_argument("--seed", default="0", help="the run's seed (default 0)")
+        sp.add_argument("--json", help="write results as JSON here")
+
+    flex = sub.add_parser("flex", help="slow elbow flexion at constant target speed")
+    flex.add_argument("--speed", default="5", help="target speed in deg/s (default 5)")
+    flex.add_argument("--resistance", default="0", help="field level: N m (constant) or N m s/rad (viscous)")
+    flex_common(flex)
+    flex.set_defaults(func=cmd_flex)
+
+    sweep = sub.add_parser("sweep", help="slow flexion over speeds x resistances")
+    sweep.add_argument("--speeds", default="5,10", help="target speeds in deg/s (default 5,10)")
+    sweep.add_argument("--resistances", default="0,0.5,1,2,4", help="field levels (default 0,0.5,1,2,4)")
+    sweep.add_argument("--plot", help="write CV of speed vs resistance as PNG here")
+    flex_common(sweep)
+    sweep.set_defaults(func=cmd_sweep)
+
+    bench = sub.add_parser("bench", help="speed against this machine's floor")
+    bench.add_argument("--json", help="write the numbers as JSON here")
+    bench.add_argument("--no-cold", action="store_true", help="skip the cold/warm start subprocesses")
+    bench.set_defaults(func=cmd_bench)
 
     prm = sub.add_parser("params", help="print every default parameter with unit and source")
     prm.set_defaults(func=cmd_params)

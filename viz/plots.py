@@ -56,3 +56,22 @@ def plot_fig3(result: dict, path) -> None:
                  f"last {result['duration_s'] - result['discard_s']:g} s used; MVC = {mvc:.0f} N")
     fig.tight_layout()
     _save_atomic(fig, path)
+
+
+def plot_sweep(result: dict, path) -> None:
+    """CV of speed against resistive torque, one line per target speed, error bars = SD across trials."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for s in result["speeds_deg_s"]:
+        cs = [c for c in result["conditions"] if c["speed_deg_s"] == s]
+        ax.errorbar([c["resistance_nm"] for c in cs], [c["results"]["cv_speed_pct"]["mean"] for c in cs],
+                    yerr=[c["results"]["cv_speed_pct"]["sd"] for c in cs], fmt="o-", capsize=3,
+                    label=f"{s:g} deg/s")
+    unit = "N m" if result["field"] == "constant" else "N m s/rad"
+    ax.set_xlabel(f"resistance ({result['field']} field, {unit})")
+    ax.set_ylabel("CV of speed (%)")
+    ax.set_title(f"Speed variability, last 3 s at constant speed ({result['trials']} trials each)")
+    ax.grid(alpha=0.3)
+    ax.set_ylim(bottom=0)
+    ax.legend(title="target speed")
+    fig.tight_layout()
+    _save_atomic(fig, path)

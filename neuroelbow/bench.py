@@ -1,0 +1,149 @@
+"""`neuroelbow bench`: how fast the engine is against this machine's floor, in one run.
+
+(a) the isometric protocol (E = 5..100, 20 trials x 3 s, plus its MVC trials);
+(b) the floor for the same trial-steps: MuJoCo stepping with no muscles (the faster
+    of mujoco.batch.Batch and a compiled loop over mj_step) plus the muscle kernel
+    alone; (c) = (a)/(b); (d) the straightforward implementation (Python loop per
+    trial and step, NumPy over units, mj_step per step) timed on a subset and scaled;
+(e) the real-time factor of one closed-loop 20 s slow flexion; (f) cold (empty
+    numba cache) and warm start of `neuroelbow isometric` in fresh processes.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from . import engine
+from . import kernels as K
+from .isometric import IsometricProtocol, run_isometric
+from .params import ModelParams
+from .plant import Plant, mj_step_address
+
+BENCH_EXCITATIONS = (5.0, 10.0, 20.0, 40.0, 60.0, 80.0, 100.0)
+
+
+@K.pjit
+def _mj_steps(fn, model_addr, data_addrs, nsteps):
+    for i in K.prange(data_addrs.shape[0]):
+        for _ in range(nsteps):
+            K._call_mj_step(fn, model_addr, data_addrs[i])
+
+
+def _best(f, repeat=3):
+    ts = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        f()
+        ts.append(time.perf_counter() - t)
+    return min(ts)
+
+
+def run_bench(log=print, repeat: int = 3, cold: bool = True) -> dict:
+    import mujoco
+    from mujoco import batch as mjbatch
+
+    params = ModelParams()
+    plant = Plant.load(params.plant)
+    protocol = IsometricProtocol(trials=20, duration_s=3.0, discard_s=1.0)
+    nsteps = protocol.nsteps(plant.dt)
+    L = len(BENCH_EXCITATIONS)
+    ntrials = (L + 1) * protocol.trials  # levels + the MVC trials
+    work = ntrials * nsteps
+    log(f"bench: {ntrials} trials x {nsteps} steps = {work} trial-steps; {K.numba.get_num_threads()} threads")
+
+    # warm everything once (compilation or cache load is measured separately in (f))
+    run_isometric(params, plant, excitations=[5.0], protocol=IsometricProtocol(trials=2, duration_s=0.1,
+                                                                                discard_s=0.0))
+    t_a = _best(lambda: run_isometric(params, plant, excitations=list(BENCH_EXCITATIONS),
+                                      protocol=protocol, seed=0), repeat)
+    log(f"(a) isometric protocol: {t_a:.3f} s")
+
+    # (b) floor: MuJoCo alone, same model work (joint held), and the muscle kernel alone
+    trials = plant.make_trials(ntrials, isometric=True)
+    daddr = np.ascontiguousarray(trials.addrs[:, K.A_DATA])
+    _mj_steps(mj_step_address(), plant.model._address, daddr, 2)
+    t_mj_loop = _best(lambda: _mj_steps(mj_step_address(), plant.model._address, daddr, nsteps), repeat)
+    b = mjbatch.Batch(plant.model, ntrials, nthread=K.numba.get_num_threads())
+    b.bind("eq_active")[:] = 1
+    b.bind("qpos")[:] = np.pi / 2
+    b.step(nstep=2)
+    t_mj_batch = _best(lambda: b.step(nstep=nsteps), repeat)
+    t_mj = min(t_mj_loop, t_mj_batch)
+    e = np.zeros((ntrials, 2))
+    e[:, 0] = np.repeat(list(BENCH_EXCITATIONS) + [100.0], protocol.trials)
+    keys = engine.trial_keys(0, 0, np.repeat(np.arange(L + 1), protocol.trials),
+                             np.tile(np.arange(protocol.trials), L + 1), 2, params.pool.n_units)
+    lm = np.full((ntrials, 2), params.muscle.l_mtc_ref_m)
+    fh = np.zeros((ntrials, 2, nsteps))
+
+    def muscles():
+        st, (rte, fmax, kse), mp = engine.build_state(params, keys, e, lm)
+        K.run_muscles(nsteps, plant.dt, e, lm, rte, fmax, kse, keys, mp, st.g, st.l, st.n, st.tn,
+                      st.c, st.out_f, st.out_q, st.out_s, fh)
+
+    muscles()
+    t_mus = _best(muscles, repeat)
+    floor = t_mj + t_mus
+    log(f"(b) floor: MuJoCo alone {t_mj:.3f} s (compiled loop {t_mj_loop:.3f} s, mujoco.batch "
+        f"{t_mj_batch:.3f} s) + muscle kernel alone {t_mus:.3f} s = {floor:.3f} s")
+    log(f"(c) ratio (a)/(b): {t_a / floor:.2f}")
+
+    # (d) straightforward implementation on a subset, scaled by trial-steps
+    from .reference import run_isometric_straightforward
+
+    sub_trials, sub_steps = 2, 300
+    sub_keys = keys[:: max(1, ntrials // sub_trials)][:sub_trials]
+    t0 = time.perf_counter()
+    run_isometric_straightforward(params, plant, sub_keys, np.array([20.0, 0.0]), sub_steps)
+    t_sub = time.perf_counter() - t0
+    t_straight = t_sub * work / (sub_trials * sub_steps)
+    log(f"(d) straightforward: {t_sub:.2f} s for {sub_trials} x {sub_steps} trial-steps -> "
+        f"{t_straight:.1f} s scaled; speed-up {t_straight / t_a:.0f}x")
+
+    out = {
+        "threads": K.numba.get_num_threads(),
+        "trial_steps": work,
+        "a_isometric_protocol_s": t_a,
+        "b_floor_s": floor,
+        "b_mujoco_alone_s": t_mj,
+        "b_mujoco_compiled_loop_s": t_mj_loop,
+        "b_mujoco_batch_s": t_mj_batch,
+        "b_muscle_kernel_alone_s": t_mus,
+        "c_ratio": t_a / floor,
+        "d_straightforward_scaled_s": t_straight,
+        "d_speedup": t_straight / t_a,
+    }
+
+    # (e) one closed-loop 20 s slow flexion
+    try:
+        from .movement import FlexionPlan, realtime_factor_single_trial
+    except ImportError:
+        realtime_factor_single_trial = None
+    if realtime_factor_single_trial is not None:
+        wall, sim = realtime_factor_single_trial(params, plant, repeat=repeat)
+        out["e_flexion_wall_s"] = wall
+        out["e_flexion_sim_s"] = sim
+        out["e_realtime_factor"] = sim / wall
+        log(f"(e) one 20 s slow flexion: {wall:.3f} s wall -> {sim / wall:.0f}x real time")
+
+    if cold:
+        cmd = [sys.executable, "-m", "neuroelbow.cli", "isometric", "--excitation", "20"]
+        with tempfile.TemporaryDirectory() as cache, tempfile.TemporaryDirectory() as cwd:
+            env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+            times = []
+            for _ in range(2):
+                t0 = time.perf_counter()
+                p = subprocess.run(cmd, env=env, cwd=cwd, capture_output=True, text=True)
+                times.append(time.perf_counter() - t0)
+                if p.returncode != 0:
+                    raise RuntimeError(f"bench: {' '.join(cmd)} failed: {p.stderr.strip()}")
+        out["f_cold_start_s"], out["f_warm_start_s"] = times
+        log(f"(f) `neuroelbow isometric --excitation 20` (20 trials x 3 s): cold {times[0]:.1f} s "
+            f"(empty numba cache), warm {times[1]:.1f} s (new process, cache loaded)")
+    return out

@@ -1,0 +1,64 @@
+"""Movement measures per trial: pure functions of sampled signals (SI units in, as named out).
+
+Speeds are in rad/s or deg/s as the caller gives them; each function says which
+quantities are unit-free.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import signal
+
+__all__ = ["lowpass_speed", "cv_pct", "peaks_per_s", "sparc", "ldlj"]
+
+
+def lowpass_speed(speed: np.ndarray, fs_hz: float, cutoff_hz: float = 20.0, order: int = 2) -> np.ndarray:
+    """Zero-phase Butterworth low-pass (2nd order, 20 Hz by default: Celik & O'Malley 2014).
+    Applied forward and backward (sosfiltfilt), so the phase is zero."""
+    sos = signal.butter(order, cutoff_hz, fs=fs_hz, output="sos")
+    return signal.sosfiltfilt(sos, np.asarray(speed, float), axis=-1)
+
+
+def cv_pct(x: np.ndarray) -> float:
+    """Coefficient of variation (SD / |mean|, population SD) in %."""
+    x = np.asarray(x, float)
+    m = x.mean()
+    if m == 0:
+        raise ValueError("CV of a zero-mean signal is undefined")
+    return float(100.0 * x.std() / abs(m))
+
+
+def peaks_per_s(speed: np.ndarray, fs_hz: float, prominence: float | None = None) -> float:
+    """Local maxima of speed per second (Doeringer & Hogan's submovement count).
+    prominence: minimal peak prominence in the speed's units (default 0: every maximum)."""
+    x = np.asarray(speed, float)
+    pk, _ = signal.find_peaks(x, prominence=prominence)
+    return float(pk.size / (x.size / fs_hz))
+
+
+def sparc(speed: np.ndarray, fs_hz: float, padlevel: int = 4, fc_hz: float = 10.0, amp_th: float = 0.05) -> float:
+    """Spectral arc length (Balasubramanian et al. 2015): the arc length of the
+    normalised magnitude spectrum of the speed, up to an adaptive cut-off (the last
+    frequency below fc_hz where the spectrum exceeds amp_th).  Unit-free, <= 0; closer
+    to 0 is smoother."""
+    x = np.asarray(speed, float)
+    nfft = int(2 ** (np.ceil(np.log2(x.size)) + padlevel))
+    f = np.arange(0, fs_hz, fs_hz / nfft)
+    mag = np.abs(np.fft.fft(x, nfft))
+    mag = mag / mag.max()
+    sel = f <= fc_hz
+    f, mag = f[sel], mag[sel]
+    above = np.flatnonzero(mag >= amp_th)
+    f, mag = f[above[0]:above[-1] + 1], mag[above[0]:above[-1] + 1]
+    df = np.diff(f) / (f[-1] - f[0])
+    return float(-np.sum(np.sqrt(df ** 2 + np.diff(mag) ** 2)))
+
+
+def ldlj(speed: np.ndarray, fs_hz: float) -> float:
+    """Log dimensionless jerk from speed (Balasubramanian et al. 2015):
+    -ln( (T^3 / v_peak^2) * integral of jerk^2 dt ).  Unit-free; closer to 0 is smoother."""
+    v = np.asarray(speed, float)
+    dt = 1.0 / fs_hz
+    dur = v.size * dt  # as in the reference implementation (N samples x dt)
+    jerk = np.diff(v, 2) / dt ** 2
+    return float(-np.log(dur ** 3 / np.max(np.abs(v)) ** 2 * np.sum(jerk ** 2) * dt))

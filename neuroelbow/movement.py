@@ -1,0 +1,290 @@
+"""Slow flexion under muscle control (MODEL.md section 5): plan, controller, fields, measures.
+
+The controller stands for the nervous system:
+(a) feed-forward: an inverse model turns the torque the plan needs (inertia x planned
+    acceleration + joint damping x planned speed + the resistive field at the planned
+    speed + gravity) into flexor and extensor forces above a co-contraction force,
+    and each force into an excitation through the inverse of that muscle's static
+    (noise-free) force-excitation relation at its current length;
+(b) feedback (optional): delayed PD on angle and speed error, added to the torque.
+
+ctl vector read by kernels.simulate: [kp (N m/rad), kd (N m s/rad), cocontraction force
+(N), unused, delay (steps), feedback on (1/0)].
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import engine
+from . import kernels as K
+from . import measures as M
+from .params import ModelParams, ParameterError
+from .plant import Plant
+
+FIELDS = {"none": K.FIELD_NONE, "constant": K.FIELD_CONSTANT, "viscous": K.FIELD_VISCOUS}
+
+
+@dataclass(frozen=True)
+class FlexionPlan:
+    """A planned slow flexion: hold, minimum-jerk ramp to a constant speed, constant
+    speed, minimum-jerk ramp down, hold."""
+
+    start_deg: float = 40.0
+    amplitude_deg: float = 40.0
+    speed_deg_s: float = 5.0
+    ramp_s: float = 0.5
+    hold_before_s: float = 0.5
+    hold_after_s: float = 1.5
+
+    def validate(self, plant: Plant) -> None:
+        lo, hi = (math.degrees(x) for x in plant.range_rad)
+        if not (math.isfinite(self.speed_deg_s) and self.speed_deg_s > 0):
+            raise ParameterError(f"speed {self.speed_deg_s!r} deg/s must be > 0")
+        if not (math.isfinite(self.amplitude_deg) and self.amplitude_deg > 0):
+            raise ParameterError(f"amplitude {self.amplitude_deg!r} deg must be > 0")
+        if not (math.isfinite(self.start_deg) and lo <= self.start_deg):
+            raise ParameterError(f"start {self.start_deg!r} deg is outside the joint range {lo:.0f}..{hi:.0f} deg")
+        if self.start_deg + self.amplitude_deg > hi:
+            raise ParameterError(
+                f"start {self.start_deg:g} deg + amplitude {self.amplitude_deg:g} deg = "
+                f"{self.start_deg + self.amplitude_deg:g} deg leaves the joint range {lo:.0f}..{hi:.0f} deg")
+        if self.constant_s < 1.0:
+            raise ParameterError(
+                f"amplitude {self.amplitude_deg:g} deg at {self.speed_deg_s:g} deg/s leaves "
+                f"{self.constant_s:.2f} s at constant speed; at least 1 s is needed "
+                f"(amplitude >= {self.speed_deg_s * (1 + self.ramp_s):g} deg)")
+
+    @property
+    def constant_s(self) -> float:
+        return (self.amplitude_deg - self.speed_deg_s * self.ramp_s) / self.speed_deg_s
+
+    @property
+    def duration_s(self) -> float:
+        return self.hold_before_s + 2 * self.ramp_s + self.constant_s + self.hold_after_s
+
+    def constant_window(self) -> tuple[float, float]:
+        """(start, end) in s of the constant-speed phase."""
+        t0 = self.hold_before_s + self.ramp_s
+        return t0, t0 + self.constant_s
+
+    def sample(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Planned angle (rad), speed (rad/s), acceleration (rad/s^2) at t = k dt."""
+        n = int(round(self.duration_s / dt)) + 1
+        t = np.arange(n) * dt
+        v = math.radians(self.speed_deg_s)
+        tr = self.ramp_s
+        t1 = self.hold_before_s
+        t2 = t1 + tr
+        t3 = t2 + self.constant_s
+        t4 = t3 + tr
+        s = lambda x: 10 * x ** 3 - 15 * x ** 4 + 6 * x ** 5  # minimum-jerk 0 -> 1
+        ds = lambda x: (30 * x ** 2 - 60 * x ** 3 + 30 * x ** 4)
+        w = np.zeros(n)
+        a = np.zeros(n)
+        up = (t >= t1) & (t < t2)
+        x = (t[up] - t1) / tr
+        w[up], a[up] = v * s(x), v * ds(x) / tr
+        w[(t >= t2) & (t < t3)] = v
+        dn = (t >= t3) & (t < t4)
+        x = (t[dn] - t3) / tr
+        w[dn], a[dn] = v * (1 - s(x)), -v * ds(x) / tr
+        theta = math.radians(self.start_deg) + np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * dt)])
+        # the integral of the ramps is exactly v tr / 2 each; rescale the tiny
+        # quadrature error so the plan ends at start + amplitude
+        th0 = math.radians(self.start_deg)
+        theta = th0 + (theta - th0) * math.radians(self.amplitude_deg) / (theta[-1] - th0)
+        return theta, w, a
+
+
+@dataclass(frozen=True)
+class Controller:
+    """The nervous system's stand-in.
+
+    Defaults and why:
+    * cocontraction_pct_mvc = 2: slow unloaded movements are made with low, roughly
+      balanced activity of both muscles; 2 %MVC is the low end of the paper's range.
+    * feedback delay 60 ms: the long-latency (transcortical) stretch response of the
+      elbow flexors arrives at ~50-70 ms; visual feedback would be ~150 ms.
+    * kp = 6 N m/rad, kd = 0.5 N m s/rad: of the order of the elbow's reflex stiffness
+      at low activation (a few to ~10 N m/rad).  Measured (4 trials, 10 deg/s, no ISI
+      noise): kp = 1 lets the co-contracted muscles' force-velocity braking drag the
+      arm to 5.4 deg/s and 12 deg short; kp = 3 reaches 9.4 deg/s and -1.9 deg; kp = 6
+      9.9 deg/s and -0.6 deg, and with noise its speed CV (33 %) is no lower than with
+      kp = 3 (35 %) or 10 (36 %): the delayed loop corrects drift but not the motor
+      units' fast force fluctuations, so it does not hide them.
+    """
+
+    cocontraction_pct_mvc: float = 2.0
+    feedback: bool = True
+    kp_nm_per_rad: float = 6.0
+    kd_nms_per_rad: float = 0.5
+    delay_s: float = 0.060
+
+    def validate(self):
+        if not (math.isfinite(self.cocontraction_pct_mvc) and 0 <= self.cocontraction_pct_mvc < 100):
+            raise ParameterError(f"cocontraction {self.cocontraction_pct_mvc!r} %MVC must be in [0, 100)")
+        if not (math.isfinite(self.delay_s) and 0 <= self.delay_s <= 1.0):
+            raise ParameterError(f"feedback delay {self.delay_s!r} s must be in [0, 1]")
+        for n in ("kp_nm_per_rad", "kd_nms_per_rad"):
+            v = getattr(self, n)
+            if not (math.isfinite(v) and v >= 0):
+                raise ParameterError(f"{n}={v!r} must be >= 0")
+
+
+@dataclass(frozen=True)
+class Field:
+    """Resistive torque applied in MuJoCo (qfrc_applied), as an exoskeleton would.
+    constant: -level tanh(omega / omega0) N m (opposes the motion, smoothed within
+    omega0 = 1 deg/s of zero speed so it does not chatter); viscous: -level omega."""
+
+    kind: str = "none"
+    level: float = 0.0
+    omega0_deg_s: float = 1.0
+
+    def validate(self):
+        if self.kind not in FIELDS:
+            raise ParameterError(f"field {self.kind!r} is unknown; allowed: {', '.join(FIELDS)}")
+        if not (math.isfinite(self.level) and self.level >= 0):
+            raise ParameterError(f"resistance {self.level!r} must be >= 0")
+
+    def torque(self, omega: np.ndarray) -> np.ndarray:
+        if self.kind == "constant":
+            return -self.level * np.tanh(omega / math.radians(self.omega0_deg_s))
+        if self.kind == "viscous":
+            return -self.level * omega
+        return np.zeros_like(omega)
+
+
+def inverse_table(params: ModelParams, plant: Plant):
+    """E(l_mtc, F): inverse of the static force-excitation relation over the lengths the
+    joint range allows.  Returns (table (nl, nf), grid (l0, dl, df), MVC force at
+    l_mtc_ref).  Where a force exceeds what a length allows, E saturates at 100."""
+    lo, hi = plant.range_rad
+    return _inverse_table(params, max(plant.moment_arms_m), lo, hi)
+
+
+@functools.lru_cache(maxsize=8)
+def _inverse_table(params: ModelParams, r: float, lo: float, hi: float, nl: int = 25, nf: int = 1001):
+    th_ref = math.radians(params.plant.theta_ref_deg)
+    lref = params.muscle.l_mtc_ref_m
+    lmin = lref - r * (hi - th_ref) - 1e-3
+    lmax = lref + r * (th_ref - lo) + 1e-3
+    lens = np.linspace(lmin, lmax, nl)
+    egrid = np.concatenate([np.linspace(0, 5, 201)[:-1], np.linspace(5, 100, 381)])
+    F = K.static_force(egrid[None, :], lens[:, None], params)  # (nl, ne)
+    mvc_ref = float(K.static_force(100.0, lref, params))
+    df = float(F[:, -1].max()) / (nf - 1)
+    fgrid = np.arange(nf) * df
+    table = np.empty((nl, nf))
+    for i in range(nl):
+        f = np.maximum.accumulate(F[i])  # monotone by construction; guard round-off
+        table[i] = np.interp(fgrid, f, egrid)
+    table.setflags(write=False)
+    return table, np.array([lmin, lens[1] - lens[0], df]), mvc_ref
+
+
+def build_inputs(params, plant, plan: FlexionPlan, ctl: Controller, field: Field):
+    theta, w, a = plan.sample(plant.dt)
+    table, grid, fmax_static = inverse_table(params, plant)
+    tau = plant.inertia_kg_m2 * a + plant.damping_nms * w - field.torque(w) - plant.gravity_torque_nm(theta)
+    planarr = np.stack([theta, w, tau, np.zeros_like(w)])
+    f_cc = ctl.cocontraction_pct_mvc / 100.0 * fmax_static
+    ctlv = np.array([ctl.kp_nm_per_rad, ctl.kd_nms_per_rad, f_cc, 0.0,
+                     int(round(ctl.delay_s / plant.dt)), 1.0 if ctl.feedback else 0.0])
+    fld = np.array([FIELDS[field.kind], field.level, math.radians(field.omega0_deg_s)])
+    r_f, r_e = plant.moment_arms_m
+    th_ref = math.radians(params.plant.theta_ref_deg)
+    lref = params.muscle.l_mtc_ref_m
+    t0 = tau[0]
+    ff = f_cc + max(t0, 0) / r_f
+    fe = f_cc + max(-t0, 0) / r_e
+    e_init = np.array([K.interp_excitation(ff, lref - r_f * (theta[0] - th_ref), table, *grid),
+                       K.interp_excitation(fe, lref + r_e * (theta[0] - th_ref), table, *grid)])
+    mv = engine.MovementInputs(plan=planarr, ctl=ctlv, inv_table=np.array(table), inv_grid=grid, field=fld,
+                               theta0_rad=float(theta[0]), e_init=e_init)
+    return mv, theta.size, fmax_static
+
+
+MEASURE_KEYS = ("cv_speed_pct", "mean_speed_deg_s", "speed_peaks_per_s", "sparc", "ldlj",
+                "final_angle_error_deg", "mean_flexor_force_n", "mean_flexor_mvc_pct",
+                "mean_extensor_force_n", "mean_extensor_mvc_pct")
+
+
+def trial_measures(res: engine.RunResult, plan: FlexionPlan, mvc_n: float, window_s: float = 3.0) -> list[dict]:
+    """Measures per trial: speed (20 Hz zero-phase low-pass) CV over the last
+    window_s of the constant-speed phase, mean speed and peaks per second there,
+    SPARC and LDLJ of the whole movement's speed, final angle error, and the muscles'
+    mean force and %MVC in the constant-speed phase."""
+    fs = 1.0 / res.dt
+    c0, c1 = plan.constant_window()
+    w0 = max(c0, c1 - window_s)
+    k0, k1 = int(round(w0 * fs)), int(round(c1 * fs))
+    m0 = int(round(plan.hold_before_s * fs))
+    m1 = int(round((c1 + plan.ramp_s) * fs))
+    target = plan.start_deg + plan.amplitude_deg
+    out = []
+    vel = np.degrees(res.channel("velocity_rad_s"))
+    ang = np.degrees(res.channel("angle_rad"))
+    ff = res.channel("flexor_force_n")
+    fe = res.channel("extensor_force_n")
+    for i in range(vel.shape[0]):
+        v = M.lowpass_speed(vel[i], fs)
+        win = v[k0:k1]
+        out.append({
+            "cv_speed_pct": M.cv_pct(win),
+            "mean_speed_deg_s": float(win.mean()),
+            "speed_peaks_per_s": M.peaks_per_s(win, fs),
+            "sparc": M.sparc(v[m0:m1], fs),
+            "ldlj": M.ldlj(v[m0:m1], fs),
+            "final_angle_error_deg": float(ang[i, -200:].mean() - target),
+            "mean_flexor_force_n": float(ff[i, k0:k1].mean()),
+            "mean_flexor_mvc_pct": float(100 * ff[i, k0:k1].mean() / mvc_n),
+            "mean_extensor_force_n": float(fe[i, k0:k1].mean()),
+            "mean_extensor_mvc_pct": float(100 * fe[i, k0:k1].mean() / mvc_n),
+        })
+    return out
+
+
+def summarize(per_trial: list[dict]) -> dict:
+    res = {}
+    for k in MEASURE_KEYS:
+        x = np.array([t[k] for t in per_trial])
+        res[k] = {"mean": float(x.mean()), "sd": float(x.std(ddof=1)) if x.size > 1 else 0.0}
+    return res
+
+
+def run_flexion(params: ModelParams, plant: Plant, plan: FlexionPlan, ctl: Controller, field: Field, *,
+                trials: int, seed: int, condition: int = 0, detail_trial: int = -1, progress=None):
+    """Run one flexion condition; returns (results dict, per-trial list, RunResult)."""
+    plan.validate(plant)
+    ctl.validate()
+    field.validate()
+    if not isinstance(trials, int) or trials < 1:
+        raise ParameterError(f"trials={trials!r} must be a positive integer")
+    mv, nsteps, fmax_static = build_inputs(params, plant, plan, ctl, field)
+    keys = engine.trial_keys(seed, engine.STREAM_FLEX, condition, np.arange(trials), 2, params.pool.n_units)
+    res = engine.run(params, plant, keys, nsteps, movement=mv, detail_trial=detail_trial, progress=progress)
+    per = trial_measures(res, plan, fmax_static)
+    return summarize(per), per, res
+
+
+def realtime_factor_single_trial(params, plant, repeat=3):
+    """Wall time of one closed-loop 20 s slow flexion (best of repeat) and its simulated time."""
+    plan = FlexionPlan(start_deg=30, amplitude_deg=90, speed_deg_s=90 / 17.5, ramp_s=0.5,
+                       hold_before_s=0.5, hold_after_s=1.5)  # 0.5 + 0.5 + 17 + 0.5 + 1.5 = 20 s
+    ctl, field = Controller(), Field("constant", 1.0)
+    mv, nsteps, _ = build_inputs(params, plant, plan, ctl, field)
+    keys = engine.trial_keys(0, engine.STREAM_FLEX, 0, [0], 2, params.pool.n_units)
+    engine.run(params, plant, keys, 100, movement=mv)
+    best = np.inf
+    for _ in range(repeat):
+        t = time.perf_counter()
+        engine.run(params, plant, keys, nsteps, movement=mv)
+        best = min(best, time.perf_counter() - t)
+    return best, nsteps * plant.dt
