@@ -90,7 +90,7 @@ def measure_mvc(params: ModelParams, plant: Plant, protocol: IsometricProtocol, 
     return float(lv[0]["mean"].mean())
 
 
-def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=5e-3, max_iter=12):
+def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=1e-2, max_iter=12):
     """Excitations whose mean flexor force is targets_pct % of mvc_n.
 
     Mean force rises monotonically with E, so f(E) = target is solved, on the

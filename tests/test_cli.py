@@ -51,3 +51,40 @@ def test_bad_input_is_one_line_exit_2(tmp_path, args, needle):
     assert "Traceback" not in p.stderr
     assert needle in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+FLEX_KEYS = {"cv_speed_pct", "mean_speed_deg_s", "speed_peaks_per_s", "sparc", "ldlj",
+             "final_angle_error_deg", "mean_flexor_force_n", "mean_flexor_mvc_pct"}
+
+
+def test_flex_and_sweep_json_shape(tmp_path):
+    p = run_cli("flex", "--speed", "10", "--amplitude", "20", "--trials", "2", "--json", "f.json", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    d = json.loads((tmp_path / "f.json").read_text())
+    assert d["scenario"] == "flex" and d["trials"] == 2 and d["speed_deg_s"] == 10.0
+    for k in ("seed", "amplitude_deg", "resistance_nm", "field", "feedback", "per_trial"):
+        assert k in d
+    assert set(d["results"]) >= FLEX_KEYS
+    assert all(set(v) == {"mean", "sd"} for v in d["results"].values())
+    assert len(d["per_trial"]) == 2
+    p = run_cli("sweep", "--speeds", "10", "--resistances", "0,1", "--amplitude", "20", "--trials", "2",
+                "--json", "s.json", "--plot", "s.png", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert "left" in p.stderr  # progress with time left
+    d = json.loads((tmp_path / "s.json").read_text())
+    assert d["scenario"] == "sweep" and len(d["conditions"]) == 2
+    for c in d["conditions"]:
+        assert {"speed_deg_s", "resistance_nm", "results"} <= set(c) and set(c["results"]) >= FLEX_KEYS
+    assert (tmp_path / "s.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["flex", "--speed", "0"], "--speed"),
+    (["flex", "--speed", "5", "--start", "120", "--amplitude", "40"], "joint range"),
+    (["flex", "--field", "spring"], "--field"),
+    (["sweep", "--speeds", ""], "--speeds"),
+])
+def test_bad_flex_input_is_one_line_exit_2(tmp_path, args, needle):
+    p = run_cli(*args, cwd=tmp_path)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and needle in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1, p.stderr
