@@ -121,16 +121,13 @@ def run_bench(log=print, repeat: int = 3, cold: bool = True) -> dict:
     }
 
     # (e) one closed-loop 20 s slow flexion
-    try:
-        from .movement import FlexionPlan, realtime_factor_single_trial
-    except ImportError:
-        realtime_factor_single_trial = None
-    if realtime_factor_single_trial is not None:
-        wall, sim = realtime_factor_single_trial(params, plant, repeat=repeat)
-        out["e_flexion_wall_s"] = wall
-        out["e_flexion_sim_s"] = sim
-        out["e_realtime_factor"] = sim / wall
-        log(f"(e) one 20 s slow flexion: {wall:.3f} s wall -> {sim / wall:.0f}x real time")
+    from .movement import realtime_factor_single_trial
+
+    wall, sim = realtime_factor_single_trial(params, plant, repeat=repeat)
+    out["e_flexion_wall_s"] = wall
+    out["e_flexion_sim_s"] = sim
+    out["e_realtime_factor"] = sim / wall
+    log(f"(e) one 20 s slow flexion: {wall:.3f} s wall -> {sim / wall:.0f}x real time")
 
     if cold:
         cmd = [sys.executable, "-m", "neuroelbow.cli", "isometric", "--excitation", "20"]

@@ -166,14 +166,12 @@ def cmd_demo(args) -> int:
     from .movement import Controller, Field, FlexionPlan, run_flexion
 
     print("\nslow flexion 40 -> 80 deg at 5 deg/s against 1 N m constant resistance, 10 trials")
-    r, per, _ = run_flexion(params, plant, FlexionPlan(speed_deg_s=5.0), Controller(), Field("constant", 1.0),
-                            trials=10, seed=0)
+    plan, ctl, field = FlexionPlan(speed_deg_s=5.0), Controller(), Field("constant", 1.0)
+    r, per, _ = run_flexion(params, plant, plan, ctl, field, trials=10, seed=0)
     print(FLEX_HEADER)
     _print_flex(5.0, 1.0, "constant", r)
-    written.append(write_json_atomic(outdir / "flex.json", {
-        "scenario": "flex", "seed": 0, "trials": 10, "speed_deg_s": 5.0, "amplitude_deg": 40.0,
-        "resistance_nm": 1.0, "field": "constant", "feedback": True, "results": r, "per_trial": per,
-        "version": __version__, "params": params.to_dict()}))
+    written.append(write_json_atomic(outdir / "flex.json", _flex_json(
+        seed=0, trials=10, plan=plan, field=field, ctl=ctl, results=r, per_trial=per, params=params)))
     from viz.plots import plot_fig3
 
     plot_fig3(out, outdir / "fig3.png")
@@ -196,7 +194,18 @@ def _flex_setup(args):
     if cc >= 100:
         raise UsageError(f"--cocontraction {args.cocontraction!r} %MVC must be < 100")
     ctl = Controller(cocontraction_pct_mvc=cc, feedback=args.feedback == "on")
-    return plan_kw, ctl, FlexionPlan, Field
+    common = dict(trials=_positive_int(args.trials, "--trials"), seed=_seed(args.seed),
+                  jpath=_out_path(args.json, "--json"))
+    return plan_kw, ctl, common, FlexionPlan, Field
+
+
+def _flex_json(*, seed, trials, plan, field, ctl, results, per_trial, params, **extra) -> dict:
+    """The flex scenario's JSON (the shape issue 3 fixes), plus run metadata."""
+    return {"scenario": "flex", "seed": seed, "trials": trials, "speed_deg_s": plan.speed_deg_s,
+            "amplitude_deg": plan.amplitude_deg, "start_deg": plan.start_deg,
+            "resistance_nm": field.level, "field": field.kind, "feedback": ctl.feedback,
+            "cocontraction_pct_mvc": ctl.cocontraction_pct_mvc, "results": results,
+            "per_trial": per_trial, **extra, "version": __version__, "params": params.to_dict()}
 
 
 def _print_flex(speed, res_nm, field, r):
@@ -217,12 +226,10 @@ def cmd_flex(args) -> int:
     from .io import write_json_atomic
     from .movement import run_flexion
 
-    plan_kw, ctl, FlexionPlan, Field = _flex_setup(args)
+    plan_kw, ctl, common, FlexionPlan, Field = _flex_setup(args)
     speed = _number(args.speed, "--speed", lo=0.0, lo_open=True)
     level = _number(args.resistance, "--resistance", lo=0.0)
-    trials = _positive_int(args.trials, "--trials")
-    seed = _seed(args.seed)
-    jpath = _out_path(args.json, "--json")
+    trials, seed, jpath = common["trials"], common["seed"], common["jpath"]
     params, plant = _load_model(args)
     plan = FlexionPlan(speed_deg_s=speed, **plan_kw)
     field = Field(args.field, level)
@@ -233,11 +240,8 @@ def cmd_flex(args) -> int:
           f"co-contraction {ctl.cocontraction_pct_mvc:g} %MVC; measures over the last 3 s at constant speed")
     print(FLEX_HEADER)
     _print_flex(speed, level, args.field, r)
-    out = {"scenario": "flex", "seed": seed, "trials": trials, "speed_deg_s": speed,
-           "amplitude_deg": plan.amplitude_deg, "start_deg": plan.start_deg, "resistance_nm": level,
-           "field": args.field, "feedback": args.feedback == "on",
-           "cocontraction_pct_mvc": ctl.cocontraction_pct_mvc, "results": r, "per_trial": per,
-           "wall_time_s": time.perf_counter() - t0, "version": __version__, "params": params.to_dict()}
+    out = _flex_json(seed=seed, trials=trials, plan=plan, field=field, ctl=ctl, results=r, per_trial=per,
+                     params=params, wall_time_s=time.perf_counter() - t0)
     if jpath:
         write_json_atomic(jpath, out)
         print(f"wrote {jpath}")
@@ -248,12 +252,10 @@ def cmd_sweep(args) -> int:
     from .io import write_json_atomic
     from .movement import run_flexion
 
-    plan_kw, ctl, FlexionPlan, Field = _flex_setup(args)
+    plan_kw, ctl, common, FlexionPlan, Field = _flex_setup(args)
     speeds = _float_list(args.speeds, "--speeds", lo=0.0, lo_open=True)
     levels = _float_list(args.resistances, "--resistances", lo=0.0)
-    trials = _positive_int(args.trials, "--trials")
-    seed = _seed(args.seed)
-    jpath = _out_path(args.json, "--json")
+    trials, seed, jpath = common["trials"], common["seed"], common["jpath"]
     ppath = _out_path(args.plot, "--plot")
     params, plant = _load_model(args)
     plans = [FlexionPlan(speed_deg_s=s, **plan_kw) for s in speeds]

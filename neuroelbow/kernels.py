@@ -353,6 +353,8 @@ def simulate(k0, k1, dt, fn_step, model_addr, addrs, sens, r_flex, r_ext, theta_
             t = k * dt
             th = qpos[0]
             om = qvel[0]
+            lm[0] = lmtc_ref - r_flex * (th - theta_ref)
+            lm[1] = lmtc_ref + r_ext * (th - theta_ref)
             if ctrl_kind == CTRL_CONSTANT:
                 for m in range(nm):
                     e[m] = e0[i, m]
@@ -373,12 +375,8 @@ def simulate(k0, k1, dt, fn_step, model_addr, addrs, sens, r_flex, r_ext, theta_
                 f_cc = ctl[2]
                 ff = f_cc + (tau / r_flex if tau > 0.0 else 0.0)
                 fe = f_cc + (-tau / r_ext if tau < 0.0 else 0.0)
-                lf = lmtc_ref - r_flex * (th - theta_ref)
-                le = lmtc_ref + r_ext * (th - theta_ref)
-                e[0] = interp_excitation(ff, lf, inv_table, inv_grid[0], inv_grid[1], inv_grid[2])
-                e[1] = interp_excitation(fe, le, inv_table, inv_grid[0], inv_grid[1], inv_grid[2])
-            lm[0] = lmtc_ref - r_flex * (th - theta_ref)
-            lm[1] = lmtc_ref + r_ext * (th - theta_ref)
+                e[0] = interp_excitation(ff, lm[0], inv_table, inv_grid[0], inv_grid[1], inv_grid[2])
+                e[1] = interp_excitation(fe, lm[1], inv_table, inv_grid[0], inv_grid[1], inv_grid[2])
             muscles_step_trial(i, t, dt, e, lm, rte, fmax, kse, keys, mp, g, l, n, tn, c,
                                out_f, out_q, out_s, force)
             if field[0] == FIELD_CONSTANT:
