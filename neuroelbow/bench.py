@@ -44,7 +44,7 @@ def _best(f, repeat=3):
     return min(ts)
 
 
-def run_bench(log=print, repeat: int = 3, cold: bool = True) -> dict:
+def run_bench(log=print, repeat: int = 5, cold: bool = True) -> dict:
     import mujoco
     from mujoco import batch as mjbatch
 

@@ -146,21 +146,24 @@ def ce_velocity(f, q, fiso, lce, mp):
     eccentric slope df/dv at v = 0 is sigma times the concentric one.  Beyond
     f_lin = F_isom (1 + f_lin_frac (F_ecc - 1)) the hyperbola continues along its
     tangent (the linear eccentric condition), so v stays finite and C1.
+
+    Both branches are computed and one is selected: branch-free, so the loop over
+    units that calls this vectorises (SIMD), which halves the muscles' cost.
     """
     lopt = mp[P_LOPT]
+    fecc = mp[P_FECC]
     vscale = min(1.0, 3.333 * q) * mp[P_BREL]
     vshape = mp[P_AREL] * fiso if lce >= lopt else mp[P_AREL]
-    if f <= fiso:
-        return -vscale * lopt * ((fiso + vshape) / (f + vshape) - 1.0)
-    one_m_fecc = (1.0 - mp[P_FECC]) * fiso
-    p1 = -vscale * one_m_fecc * one_m_fecc / (mp[P_SIGMA] * (fiso + vshape))
-    p2 = -mp[P_FECC] * fiso
+    conc = -vscale * lopt * ((fiso + vshape) / (f + vshape) - 1.0)
+    a = (1.0 - fecc) * fiso
+    p1 = -vscale * a * a / (mp[P_SIGMA] * (fiso + vshape))
+    p2 = -fecc * fiso
     p3 = -p1 / (fiso + p2)
-    flin = fiso * (1.0 + mp[P_FLIN] * (mp[P_FECC] - 1.0))
-    if f <= flin:
-        return lopt * (p1 / (f + p2) + p3)
+    flin = fiso * (1.0 + mp[P_FLIN] * (fecc - 1.0))
+    fh = min(f, flin)  # on the hyperbola up to f_lin, then along its tangent
     d = flin + p2
-    return lopt * (p1 / d + p3 - p1 / (d * d) * (f - flin))
+    ecc = lopt * (p1 / (fh + p2) + p3 - p1 / (d * d) * (f - fh))
+    return conc if f <= fiso else ecc
 
 
 @jit
@@ -170,8 +173,7 @@ def muscles_step_trial(i, t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn,
 
     e, lmtc, force: (M,) excitation, musculotendon length (m), muscle force (N, the
     sum of the units' tendon forces at the step's start).  State arrays (T, M, U)
-    are updated in place at [i].  (The unit body is written out in this loop rather
-    than in a helper: passing per-unit array views cost 3x the arithmetic.)
+    are updated in place at [i].
 
     Discharge process (MODEL.md s.2): while E >= RTE the unit fires at
     FR = min(g (E - RTE) + mfr, FR_max); at each discharge the next ISI is
@@ -185,48 +187,62 @@ def muscles_step_trial(i, t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn,
     Contraction (MODEL.md s.3), explicit Euler: Ca2+ gamma with tau_act/tau_rel,
     active state q(gamma, lce), tendon force from lse, CE velocity from the
     force-velocity relation at f = F_se / (q Fmax).
+
+    Two passes over the units: the discharges (scalar; a unit fires every ~25-125
+    steps, so the branch is rarely taken), then the contraction, which is
+    branch-free and vectorises; the force sum is a third, ordered loop so its
+    rounding does not depend on vector width.
     """
     gain, mfr, frmax, cv, refr = mp[P_GAIN], mp[P_MFR], mp[P_FRMAX], mp[P_CV], mp[P_REFR]
     slack, cmax, t_act, t_rel = mp[P_SLACK], mp[P_C], mp[P_TAU_ACT], mp[P_TAU_REL]
     t_end = t + dt
+    nu = rte.shape[1]
     for m in range(rte.shape[0]):
-        total = 0.0
         em = e[m]
         lm = lmtc[m]
-        for u in range(rte.shape[1]):
+        rv, kv, nv, tv, cnt, sv = rte[m], keys[i, m], n[i, m], tn[i, m], c[i, m], out_s[i, m]
+        for u in range(nu):
             spiked = 0
-            r = rte[m, u]
+            r = rv[u]
             if em >= r:
-                fr = min(gain * (em - r) + mfr, frmax)
-                if tn[i, m, u] == np.inf:  # newly recruited: random first phase
-                    tn[i, m, u] = t + uniform01(keys[i, m, u], c[i, m, u]) / fr
-                    c[i, m, u] += _ONE
-                    n[i, m, u] = 0.0
-                while tn[i, m, u] < t_end:
-                    xi = std_normal(keys[i, m, u], c[i, m, u])
-                    c[i, m, u] += _ONE
-                    isi = max((1.0 + cv * xi) / fr, refr)
-                    n[i, m, u] = 0.5 / (isi * frmax)
-                    tn[i, m, u] += isi
-                    spiked = 1
+                tnu = tv[u]
+                if tnu < t_end or tnu == np.inf:
+                    fr = min(gain * (em - r) + mfr, frmax)
+                    if tnu == np.inf:  # newly recruited: random first phase
+                        tnu = t + uniform01(kv[u], cnt[u]) / fr
+                        cnt[u] += _ONE
+                        nv[u] = 0.0
+                    while tnu < t_end:
+                        xi = std_normal(kv[u], cnt[u])
+                        cnt[u] += _ONE
+                        isi = max((1.0 + cv * xi) / fr, refr)
+                        nv[u] = 0.5 / (isi * frmax)
+                        tnu += isi
+                        spiked = 1
+                    tv[u] = tnu
             else:
-                tn[i, m, u] = np.inf
-                n[i, m, u] = 0.0
-            lce = l[i, m, u]
-            gamma = g[i, m, u]
+                tv[u] = np.inf
+                nv[u] = 0.0
+            sv[u] = spiked
+        gv, lv, fv, qv, fm, ks = g[i, m], l[i, m], out_f[i, m], out_q[i, m], fmax[m], kse[m]
+        for u in range(nu):
+            lce = lv[u]
+            gamma = gv[u]
             lse = lm - lce - slack
-            fse = kse[m, u] * lse * lse if lse > 0.0 else 0.0
+            fse = ks[u] * lse * lse
+            fse = fse if lse > 0.0 else 0.0
             fiso = force_length(lce, mp)
             q = active_state(gamma, lce, mp)
-            v = ce_velocity(fse / (q * fmax[m, u]), q, fiso, lce, mp)
-            cn = cmax * n[i, m, u]
+            v = ce_velocity(fse / (q * fm[u]), q, fiso, lce, mp)
+            cn = cmax * nv[u]
             tau = t_act if cn >= gamma else t_rel
-            g[i, m, u] = gamma + dt * (cn - gamma) / tau
-            l[i, m, u] = lce + dt * v
-            out_q[i, m, u] = q
-            out_f[i, m, u] = fse
-            out_s[i, m, u] = spiked
-            total += fse
+            gv[u] = gamma + dt * (cn - gamma) / tau
+            lv[u] = lce + dt * v
+            qv[u] = q
+            fv[u] = fse
+        total = 0.0
+        for u in range(nu):
+            total += fv[u]
         force[m] = total
 
 

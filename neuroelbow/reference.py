@@ -68,11 +68,10 @@ def ce_velocity(f, q, fiso, lce, p: ModelParams):
     p2 = -m.f_ecc * fiso
     p3 = -p1 / (fiso + p2)
     flin = fiso * (1.0 + m.f_lin_frac * (m.f_ecc - 1.0))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ecc = lopt * (p1 / (f + p2) + p3)
-        d = flin + p2
-        lin = lopt * (p1 / d + p3 - p1 / (d * d) * (f - flin))
-    return np.where(f <= fiso, conc, np.where(f <= flin, ecc, lin))
+    fh = np.minimum(f, flin)
+    d = flin + p2
+    ecc = lopt * (p1 / (fh + p2) + p3 - p1 / (d * d) * (f - fh))
+    return np.where(f <= fiso, conc, ecc)
 
 
 class Twin:
