@@ -1,8 +1,16 @@
-"""The `neuroelbow` command line."""
+"""The `neuroelbow` command line.
+
+Each scenario command parses and validates its flags into an ``inputs`` dict
+(plain numbers and lists), then calls the scenario's runner with the model
+parameters and the plant.  The result JSON records ``inputs``, the full ``params``,
+the MJCF path, the seed and the version, so ``neuroelbow replay OUT.json`` re-runs
+exactly the same thing and checks that it gets the same numbers.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -11,6 +19,7 @@ from pathlib import Path
 from . import __version__
 
 EXIT_USAGE = 2
+FIELDS = ("constant", "viscous", "none")
 
 
 class UsageError(Exception):
@@ -21,29 +30,32 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+# --- parsing of typed values ----------------------------------------------------------
 def _float_list(text: str, name: str, *, lo=None, hi=None, lo_open=False, hi_open=False) -> list[float]:
     parts = [p.strip() for p in str(text).split(",")]
-    if not text.strip() or any(p == "" for p in parts):
+    if not str(text).strip() or any(p == "" for p in parts):
         raise UsageError(f"{name} {text!r} is not a comma-separated list of numbers (e.g. 2,5,10)")
-    out = []
-    for p in parts:
-        try:
-            v = float(p)
-        except ValueError:
-            raise UsageError(f"{name} {text!r}: {p!r} is not a number") from None
-        if not math.isfinite(v):
-            raise UsageError(f"{name} {text!r}: {p!r} is not a finite number")
-        if lo is not None and (v <= lo if lo_open else v < lo):
-            raise UsageError(f"{name} {p!r} must be {'>' if lo_open else '>='} {lo:g}")
-        if hi is not None and (v >= hi if hi_open else v > hi):
-            raise UsageError(f"{name} {p!r} must be {'<' if hi_open else '<='} {hi:g}")
-        out.append(v)
-    return out
+    return [_number(p, name, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, whole=text) for p in parts]
 
 
-def _positive_int(text: str, name: str) -> int:
+def _number(text, name: str, *, lo=None, hi=None, lo_open=False, hi_open=False, whole=None) -> float:
+    ctx = f"{name} {whole!r}: {text!r}" if whole is not None else f"{name} {text!r}"
     try:
-        v = int(text)
+        v = float(text)
+    except (TypeError, ValueError):
+        raise UsageError(f"{ctx} is not a number") from None
+    if not math.isfinite(v):
+        raise UsageError(f"{ctx} is not a finite number")
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        raise UsageError(f"{ctx} must be {'>' if lo_open else '>='} {lo:g}")
+    if hi is not None and (v >= hi if hi_open else v > hi):
+        raise UsageError(f"{ctx} must be {'<' if hi_open else '<='} {hi:g}")
+    return v
+
+
+def _positive_int(text, name: str) -> int:
+    try:
+        v = int(str(text))
     except (TypeError, ValueError):
         raise UsageError(f"{name} {text!r} is not an integer") from None
     if v < 1:
@@ -51,35 +63,14 @@ def _positive_int(text: str, name: str) -> int:
     return v
 
 
-def _seed(text: str) -> int:
+def _seed(text) -> int:
     try:
-        v = int(text)
+        v = int(str(text))
     except (TypeError, ValueError):
         raise UsageError(f"--seed {text!r} is not a non-negative integer") from None
     if v < 0:
         raise UsageError(f"--seed {text!r} must be a non-negative integer")
     return v
-
-
-def _number(text: str, name: str, *, lo=None, lo_open=False) -> float:
-    try:
-        v = float(text)
-    except (TypeError, ValueError):
-        raise UsageError(f"{name} {text!r} is not a number") from None
-    if not math.isfinite(v):
-        raise UsageError(f"{name} {text!r} is not a finite number")
-    if lo is not None and (v <= lo if lo_open else v < lo):
-        raise UsageError(f"{name} {text!r} must be {'>' if lo_open else '>='} {lo:g}")
-    return v
-
-
-def _load_model(args):
-    from .params import ModelParams
-    from .plant import Plant
-
-    params = ModelParams()
-    plant = Plant.load(params.plant, path=getattr(args, "mjcf", None))
-    return params, plant
 
 
 def _out_path(text: str | None, name: str):
@@ -89,7 +80,92 @@ def _out_path(text: str | None, name: str):
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise UsageError(f"{name} {text!r}: directory {str(parent)!r} does not exist")
+    if p.is_dir():
+        raise UsageError(f"{name} {text!r} is a directory, not a file")
     return p
+
+
+# --- model: parameters file and MJCF -------------------------------------------------
+def load_params_file(path: str):
+    """ModelParams from a TOML file ([pool], [muscle], [plant] tables) or from a result
+    JSON written by neuroelbow (its "params")."""
+    from .params import ModelParams, ParameterError
+
+    p = Path(path)
+    if not p.is_file():
+        raise UsageError(f"--params {path!r}: file does not exist")
+    try:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise UsageError(f"--params {path!r}: cannot be read ({e.__class__.__name__})") from None
+    if p.suffix.lower() == ".json":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise UsageError(f"--params {path!r}: not valid JSON ({e.msg} at line {e.lineno})") from None
+        if isinstance(data, dict) and "params" in data:
+            data = data["params"]
+    else:
+        import tomllib
+
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise UsageError(f"--params {path!r}: not valid TOML ({e})") from None
+    if not isinstance(data, dict):
+        raise UsageError(f"--params {path!r}: expected tables pool / muscle / plant")
+    try:
+        return ModelParams.from_dict(data)
+    except ParameterError as e:
+        raise UsageError(f"--params {path!r}: {e}") from None
+
+
+def _model(params_path=None, mjcf=None, params=None):
+    from .params import ModelParams
+    from .plant import Plant
+
+    if params is None:
+        params = load_params_file(params_path) if params_path else ModelParams()
+    if mjcf is not None and not Path(mjcf).is_file():
+        raise UsageError(f"--mjcf {mjcf!r}: file does not exist")
+    return params, Plant.load(params.plant, path=mjcf)
+
+
+def _meta(params, mjcf) -> dict:
+    return {"version": __version__, "params": params.to_dict(), "mjcf": mjcf}
+
+
+# --- isometric ------------------------------------------------------------------------
+def parse_isometric(args) -> dict:
+    if (args.excitation is None) == (args.target_mvc is None):
+        raise UsageError("give exactly one of --excitation or --target-mvc")
+    exc = tgt = None
+    if args.excitation is not None:
+        exc = _float_list(args.excitation, "--excitation", lo=0.0, hi=100.0)
+    else:
+        tgt = _float_list(args.target_mvc, "--target-mvc", lo=0.0, hi=100.0, lo_open=True, hi_open=True)
+    duration = _number(args.duration, "--duration", lo=0.0, lo_open=True)
+    discard = _number(args.discard, "--discard", lo=0.0)
+    if discard >= duration:
+        raise UsageError(f"--discard {args.discard!r} s must be less than --duration {args.duration!r} s")
+    return {"excitation": exc, "target_mvc_pct": tgt, "trials": _positive_int(args.trials, "--trials"),
+            "duration_s": duration, "discard_s": discard, "seed": _seed(args.seed)}
+
+
+def run_isometric_inputs(inputs: dict, params, plant, *, detail_trial=-1):
+    from .isometric import IsometricProtocol, run_isometric
+
+    protocol = IsometricProtocol(trials=inputs["trials"], duration_s=inputs["duration_s"],
+                                 discard_s=inputs["discard_s"])
+    nlev = len(inputs["excitation"] or inputs["target_mvc_pct"])
+    _log(f"isometric: {nlev} level(s) x {protocol.trials} trials x {protocol.duration_s:g} s, "
+         f"seed {inputs['seed']}")
+    t0 = time.perf_counter()
+    out, res = run_isometric(params, plant, excitations=inputs["excitation"],
+                             target_mvc_pct=inputs["target_mvc_pct"], protocol=protocol,
+                             seed=inputs["seed"], log=_log, detail_trial=detail_trial)
+    out["wall_time_s"] = time.perf_counter() - t0
+    return out, res
 
 
 def _print_isometric(out: dict) -> None:
@@ -107,105 +183,101 @@ def _print_isometric(out: dict) -> None:
           + ", ".join(f"{lv['excitation']:.3f}" for lv in out["levels"]))
 
 
-def cmd_isometric(args) -> int:
-    from .io import write_json_atomic
-    from .isometric import IsometricProtocol, run_isometric
-
-    if (args.excitation is None) == (args.target_mvc is None):
-        raise UsageError("give exactly one of --excitation or --target-mvc")
-    exc = tgt = None
-    if args.excitation is not None:
-        exc = _float_list(args.excitation, "--excitation", lo=0.0, hi=100.0)
-    else:
-        tgt = _float_list(args.target_mvc, "--target-mvc", lo=0.0, hi=100.0, lo_open=True, hi_open=True)
-    trials = _positive_int(args.trials, "--trials")
-    duration = _number(args.duration, "--duration", lo=0.0, lo_open=True)
-    discard = _number(args.discard, "--discard", lo=0.0)
-    if discard >= duration:
-        raise UsageError(f"--discard {args.discard!r} s must be less than --duration {args.duration!r} s")
-    seed = _seed(args.seed)
-    jpath = _out_path(args.json, "--json")
-    ppath = _out_path(args.plot, "--plot")
-    params, plant = _load_model(args)
-    protocol = IsometricProtocol(trials=trials, duration_s=duration, discard_s=discard)
-    t0 = time.perf_counter()
-    _log(f"isometric: {len(exc or tgt)} level(s) x {trials} trials x {duration:g} s, seed {seed}")
-    out, _ = run_isometric(params, plant, excitations=exc, target_mvc_pct=tgt, protocol=protocol,
-                           seed=seed, log=_log)
-    out["wall_time_s"] = time.perf_counter() - t0
-    out["version"] = __version__
-    out["params"] = params.to_dict()
-    _print_isometric(out)
-    if jpath:
-        write_json_atomic(jpath, out)
-        print(f"wrote {jpath}")
-    if ppath:
-        from viz.plots import plot_fig3
-
-        plot_fig3(out, ppath)
-        print(f"wrote {ppath}")
-    return 0
-
-
-def cmd_demo(args) -> int:
-    from .io import write_json_atomic
-    from .isometric import IsometricProtocol, run_isometric
-
-    outdir = Path(args.out)
-    outdir.mkdir(parents=True, exist_ok=True)
-    params, plant = _load_model(args)
-    t0 = time.perf_counter()
-    print("neuroelbow demo: the paper's isometric experiment at low force (Fig. 3)")
-    protocol = IsometricProtocol(trials=20, duration_s=3.0, discard_s=1.0)
-    out, _ = run_isometric(params, plant, target_mvc_pct=[2, 5, 10, 20, 40], protocol=protocol,
-                           seed=0, log=_log)
-    out["version"] = __version__
-    out["params"] = params.to_dict()
-    _print_isometric(out)
-    written = [write_json_atomic(outdir / "isometric.json", out)]
-    from .movement import Controller, Field, FlexionPlan, run_flexion
-
-    print("\nslow flexion 40 -> 80 deg at 5 deg/s against 1 N m constant resistance, 10 trials")
-    plan, ctl, field = FlexionPlan(speed_deg_s=5.0), Controller(), Field("constant", 1.0)
-    r, per, _ = run_flexion(params, plant, plan, ctl, field, trials=10, seed=0)
-    print(FLEX_HEADER)
-    _print_flex(5.0, 1.0, "constant", r)
-    written.append(write_json_atomic(outdir / "flex.json", _flex_json(
-        seed=0, trials=10, plan=plan, field=field, ctl=ctl, results=r, per_trial=per, params=params)))
-    from viz.plots import plot_fig3
-
-    plot_fig3(out, outdir / "fig3.png")
-    written.append(outdir / "fig3.png")
-    print(f"\ndone in {time.perf_counter() - t0:.1f} s; outputs:")
-    for w in written:
-        print(f"  {w.resolve()}")
-    return 0
-
-
-def _flex_setup(args):
-    from .movement import Controller, Field, FlexionPlan
-
-    if args.field not in ("none", "constant", "viscous"):
-        raise UsageError(f"--field {args.field!r} is unknown; allowed: constant, viscous, none")
+# --- flexion and sweep -------------------------------------------------------------------
+def _parse_flex_common(args) -> dict:
+    if args.field not in FIELDS:
+        raise UsageError(f"--field {args.field!r} is unknown; allowed: {', '.join(FIELDS)}")
     if args.feedback not in ("on", "off"):
         raise UsageError(f"--feedback {args.feedback!r} must be on or off")
-    plan_kw = dict(start_deg=_number(args.start, "--start"), amplitude_deg=_number(args.amplitude, "--amplitude"))
-    cc = _number(args.cocontraction, "--cocontraction", lo=0.0)
-    if cc >= 100:
-        raise UsageError(f"--cocontraction {args.cocontraction!r} %MVC must be < 100")
-    ctl = Controller(cocontraction_pct_mvc=cc, feedback=args.feedback == "on")
-    common = dict(trials=_positive_int(args.trials, "--trials"), seed=_seed(args.seed),
-                  jpath=_out_path(args.json, "--json"))
-    return plan_kw, ctl, common, FlexionPlan, Field
+    return {"amplitude_deg": _number(args.amplitude, "--amplitude", lo=0.0, lo_open=True),
+            "start_deg": _number(args.start, "--start"),
+            "field": args.field,
+            "cocontraction_pct_mvc": _number(args.cocontraction, "--cocontraction", lo=0.0, hi=100.0,
+                                             hi_open=True),
+            "feedback": args.feedback == "on",
+            "trials": _positive_int(args.trials, "--trials"), "seed": _seed(args.seed)}
 
 
-def _flex_json(*, seed, trials, plan, field, ctl, results, per_trial, params, **extra) -> dict:
-    """The flex scenario's JSON (the shape issue 3 fixes), plus run metadata."""
-    return {"scenario": "flex", "seed": seed, "trials": trials, "speed_deg_s": plan.speed_deg_s,
-            "amplitude_deg": plan.amplitude_deg, "start_deg": plan.start_deg,
-            "resistance_nm": field.level, "field": field.kind, "feedback": ctl.feedback,
-            "cocontraction_pct_mvc": ctl.cocontraction_pct_mvc, "results": results,
-            "per_trial": per_trial, **extra, "version": __version__, "params": params.to_dict()}
+def parse_flex(args) -> dict:
+    d = _parse_flex_common(args)
+    d["speed_deg_s"] = _number(args.speed, "--speed", lo=0.0, lo_open=True)
+    d["resistance_nm"] = _number(args.resistance, "--resistance", lo=0.0)
+    return d
+
+
+def parse_sweep(args) -> dict:
+    d = _parse_flex_common(args)
+    d["speeds_deg_s"] = _float_list(args.speeds, "--speeds", lo=0.0, lo_open=True)
+    d["resistances_nm"] = _float_list(args.resistances, "--resistances", lo=0.0)
+    return d
+
+
+def _flex_parts(inputs: dict, speed: float, resistance: float):
+    from .movement import Controller, Field, FlexionPlan
+
+    plan = FlexionPlan(speed_deg_s=speed, amplitude_deg=inputs["amplitude_deg"], start_deg=inputs["start_deg"])
+    ctl = Controller(cocontraction_pct_mvc=inputs["cocontraction_pct_mvc"], feedback=inputs["feedback"])
+    return plan, ctl, Field(inputs["field"], resistance)
+
+
+def run_flex_inputs(inputs: dict, params, plant, *, detail_trial=-1):
+    from .movement import run_flexion
+
+    plan, ctl, field = _flex_parts(inputs, inputs["speed_deg_s"], inputs["resistance_nm"])
+    t0 = time.perf_counter()
+    r, per, res = run_flexion(params, plant, plan, ctl, field, trials=inputs["trials"], seed=inputs["seed"],
+                              detail_trial=detail_trial)
+    out = {"scenario": "flex", "seed": inputs["seed"], "trials": inputs["trials"],
+           "speed_deg_s": plan.speed_deg_s, "amplitude_deg": plan.amplitude_deg, "start_deg": plan.start_deg,
+           "resistance_nm": field.level, "field": field.kind, "feedback": ctl.feedback,
+           "cocontraction_pct_mvc": ctl.cocontraction_pct_mvc, "duration_s": plan.duration_s,
+           "results": r, "per_trial": per, "wall_time_s": time.perf_counter() - t0}
+    return out, res
+
+
+def run_sweep_inputs(inputs: dict, params, plant, *, record=None):
+    """All speed x resistance conditions, each its own batch.  On Ctrl-C, returns the
+    finished conditions with "partial": true.  record: optional (speed, resistance)
+    to keep that condition's run for a recording (returned second)."""
+    from .movement import run_flexion
+
+    speeds, levels = inputs["speeds_deg_s"], inputs["resistances_nm"]
+    parts = {(s, r): _flex_parts(inputs, s, r) for s in speeds for r in levels}
+    for plan, _, _ in parts.values():
+        plan.validate(plant)
+    conds = list(parts)
+    total_sim = sum(parts[c][0].duration_s for c in conds)
+    done_sim = 0.0
+    t0 = time.perf_counter()
+    conditions, kept, partial = [], None, False
+    try:
+        for n, (s, lev) in enumerate(conds):
+            plan, ctl, field = parts[(s, lev)]
+            keep = record is not None and (s, lev) == tuple(record)
+            r, _, res = run_flexion(params, plant, plan, ctl, field, trials=inputs["trials"],
+                                    seed=inputs["seed"], condition=n, detail_trial=0 if keep else -1)
+            if keep:
+                kept = res
+            conditions.append({"speed_deg_s": s, "resistance_nm": lev, "results": r})
+            done_sim += plan.duration_s
+            el = time.perf_counter() - t0
+            _log(f"sweep: {n + 1}/{len(conds)} conditions ({s:g} deg/s, {lev:g} N m) done, "
+                 f"{el:.0f} s elapsed, ~{el / done_sim * (total_sim - done_sim):.0f} s left")
+    except KeyboardInterrupt:
+        partial = True
+        _log(f"sweep: interrupted after {len(conditions)} of {len(conds)} conditions; keeping those")
+    out = {"scenario": "sweep", "seed": inputs["seed"], "trials": inputs["trials"], "speeds_deg_s": speeds,
+           "resistances_nm": levels, "field": inputs["field"], "feedback": inputs["feedback"],
+           "amplitude_deg": inputs["amplitude_deg"], "start_deg": inputs["start_deg"],
+           "cocontraction_pct_mvc": inputs["cocontraction_pct_mvc"], "partial": partial,
+           "conditions": conditions, "wall_time_s": time.perf_counter() - t0}
+    return out, kept
+
+
+FLEX_HEADER = (f"{'speed':>8} {'resist':>8} {'field':>9} {'CV speed (%)':>15} {'speed':>7} {'pk/s':>6} "
+               f"{'SPARC':>7} {'LDLJ':>7} {'err':>7} {'F_flex':>8} {'%MVC':>6}\n"
+               f"{'(deg/s)':>8} {'(N m)':>8} {'':>9} {'mean +- SD':>15} {'(deg/s)':>7} {'':>6} "
+               f"{'':>7} {'':>7} {'(deg)':>7} {'(N)':>8} {'':>6}")
 
 
 def _print_flex(speed, res_nm, field, r):
@@ -216,88 +288,194 @@ def _print_flex(speed, res_nm, field, r):
           f"{r['mean_flexor_force_n']['mean']:8.1f} {r['mean_flexor_mvc_pct']['mean']:6.2f}")
 
 
-FLEX_HEADER = (f"{'speed':>8} {'resist':>8} {'field':>9} {'CV speed (%)':>15} {'speed':>7} {'pk/s':>6} "
-               f"{'SPARC':>7} {'LDLJ':>7} {'err':>7} {'F_flex':>8} {'%MVC':>6}\n"
-               f"{'(deg/s)':>8} {'(N m)':>8} {'':>9} {'mean +- SD':>15} {'(deg/s)':>7} {'':>6} "
-               f"{'':>7} {'':>7} {'(deg)':>7} {'(N)':>8} {'':>6}")
+def _print_scenario(out: dict) -> None:
+    if out["scenario"] == "isometric":
+        _print_isometric(out)
+    elif out["scenario"] == "flex":
+        print(f"slow flexion: {out['start_deg']:g} -> {out['start_deg'] + out['amplitude_deg']:g} deg at "
+              f"{out['speed_deg_s']:g} deg/s, {out['trials']} trials ({out['duration_s']:.1f} s each), "
+              f"feedback {'on' if out['feedback'] else 'off'}, co-contraction "
+              f"{out['cocontraction_pct_mvc']:g} %MVC; measures over the last 3 s at constant speed")
+        print(FLEX_HEADER)
+        _print_flex(out["speed_deg_s"], out["resistance_nm"], out["field"], out["results"])
+    else:
+        print(FLEX_HEADER)
+        for c in out["conditions"]:
+            _print_flex(c["speed_deg_s"], c["resistance_nm"], out["field"], c["results"])
 
 
-def cmd_flex(args) -> int:
+# --- commands -----------------------------------------------------------------------------
+def _write_outputs(out, args):
     from .io import write_json_atomic
-    from .movement import run_flexion
 
-    plan_kw, ctl, common, FlexionPlan, Field = _flex_setup(args)
-    speed = _number(args.speed, "--speed", lo=0.0, lo_open=True)
-    level = _number(args.resistance, "--resistance", lo=0.0)
-    trials, seed, jpath = common["trials"], common["seed"], common["jpath"]
-    params, plant = _load_model(args)
-    plan = FlexionPlan(speed_deg_s=speed, **plan_kw)
-    field = Field(args.field, level)
-    t0 = time.perf_counter()
-    r, per, _ = run_flexion(params, plant, plan, ctl, field, trials=trials, seed=seed)
-    print(f"slow flexion: {plan.start_deg:g} -> {plan.start_deg + plan.amplitude_deg:g} deg at "
-          f"{speed:g} deg/s, {trials} trials ({plan.duration_s:.1f} s each), feedback {args.feedback}, "
-          f"co-contraction {ctl.cocontraction_pct_mvc:g} %MVC; measures over the last 3 s at constant speed")
-    print(FLEX_HEADER)
-    _print_flex(speed, level, args.field, r)
-    out = _flex_json(seed=seed, trials=trials, plan=plan, field=field, ctl=ctl, results=r, per_trial=per,
-                     params=params, wall_time_s=time.perf_counter() - t0)
+    jpath = getattr(args, "json_path", None)
     if jpath:
         write_json_atomic(jpath, out)
         print(f"wrote {jpath}")
+
+
+def cmd_isometric(args) -> int:
+    inputs = parse_isometric(args)
+    args.json_path = _out_path(args.json, "--json")
+    ppath = _out_path(args.plot, "--plot")
+    params, plant = _model(args.params, args.mjcf)
+    out, _ = run_isometric_inputs(inputs, params, plant)
+    out.update(inputs=inputs, **_meta(params, args.mjcf))
+    _print_isometric(out)
+    _write_outputs(out, args)
+    if ppath:
+        from viz.plots import plot_fig3
+
+        plot_fig3(out, ppath)
+        print(f"wrote {ppath}")
+    return 0
+
+
+def cmd_flex(args) -> int:
+    inputs = parse_flex(args)
+    args.json_path = _out_path(args.json, "--json")
+    params, plant = _model(args.params, args.mjcf)
+    out, _ = run_flex_inputs(inputs, params, plant)
+    out.update(inputs=inputs, **_meta(params, args.mjcf))
+    _print_scenario(out)
+    _write_outputs(out, args)
     return 0
 
 
 def cmd_sweep(args) -> int:
-    from .io import write_json_atomic
-    from .movement import run_flexion
-
-    plan_kw, ctl, common, FlexionPlan, Field = _flex_setup(args)
-    speeds = _float_list(args.speeds, "--speeds", lo=0.0, lo_open=True)
-    levels = _float_list(args.resistances, "--resistances", lo=0.0)
-    trials, seed, jpath = common["trials"], common["seed"], common["jpath"]
+    inputs = parse_sweep(args)
+    args.json_path = _out_path(args.json, "--json")
     ppath = _out_path(args.plot, "--plot")
-    params, plant = _load_model(args)
-    plans = [FlexionPlan(speed_deg_s=s, **plan_kw) for s in speeds]
-    for p in plans:
-        p.validate(plant)
-    conds = [(i, j) for i in range(len(speeds)) for j in range(len(levels))]
-    total_sim = sum(plans[i].duration_s for i, _ in conds)
-    done_sim = 0.0
-    t0 = time.perf_counter()
-    conditions = []
-    partial = False
-    try:
-        for n, (i, j) in enumerate(conds):
-            r, _, _ = run_flexion(params, plant, plans[i], ctl, Field(args.field, levels[j]), trials=trials,
-                                  seed=seed, condition=n)
-            conditions.append({"speed_deg_s": speeds[i], "resistance_nm": levels[j], "results": r})
-            done_sim += plans[i].duration_s
-            el = time.perf_counter() - t0
-            left = el / done_sim * (total_sim - done_sim)
-            _log(f"sweep: {n + 1}/{len(conds)} conditions ({speeds[i]:g} deg/s, {levels[j]:g} N m) "
-                 f"done, {el:.0f} s elapsed, ~{left:.0f} s left")
-    except KeyboardInterrupt:
-        partial = True
-        _log(f"sweep: interrupted after {len(conditions)} of {len(conds)} conditions; writing those")
-    print(FLEX_HEADER)
-    for c in conditions:
-        _print_flex(c["speed_deg_s"], c["resistance_nm"], args.field, c["results"])
-    out = {"scenario": "sweep", "seed": seed, "trials": trials, "speeds_deg_s": speeds,
-           "resistances_nm": levels, "field": args.field, "feedback": args.feedback == "on",
-           "amplitude_deg": plan_kw["amplitude_deg"], "start_deg": plan_kw["start_deg"],
-           "cocontraction_pct_mvc": ctl.cocontraction_pct_mvc, "partial": partial,
-           "conditions": conditions, "wall_time_s": time.perf_counter() - t0, "version": __version__,
-           "params": params.to_dict()}
-    if jpath:
-        write_json_atomic(jpath, out)
-        print(f"wrote {jpath}")
-    if ppath and conditions:
+    params, plant = _model(args.params, args.mjcf)
+    out, _ = run_sweep_inputs(inputs, params, plant)
+    out.update(inputs=inputs, **_meta(params, args.mjcf))
+    _print_scenario(out)
+    _write_outputs(out, args)
+    if ppath and out["conditions"]:
         from viz.plots import plot_sweep
 
         plot_sweep(out, ppath)
         print(f"wrote {ppath}")
-    return 130 if partial else 0
+    return 130 if out["partial"] else 0
+
+
+RUNNERS = {"isometric": run_isometric_inputs, "flex": run_flex_inputs, "sweep": run_sweep_inputs}
+# keys that legitimately differ between a run and its replay
+_VOLATILE = {"wall_time_s"}
+
+
+def _diff(a, b, path="") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            if k in _VOLATILE:
+                continue
+            if k not in a or k not in b:
+                out.append(f"{path}.{k}: only in {'the file' if k in a else 'the replay'}")
+            else:
+                out += _diff(a[k], b[k], f"{path}.{k}")
+        return out
+    if isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            return [f"{path}: {len(a)} entries vs {len(b)}"]
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in _diff(x, y, f"{path}[{i}]")]
+    return [] if a == b else [f"{path}: {a!r} vs {b!r}"]
+
+
+def cmd_replay(args) -> int:
+    from .io import write_json_atomic
+    from .params import ModelParams, ParameterError
+
+    p = Path(args.file)
+    if not p.is_file():
+        raise UsageError(f"replay: file {args.file!r} does not exist")
+    try:
+        old = json.loads(p.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UsageError(f"replay: {args.file!r} is not a neuroelbow result JSON ({e.__class__.__name__})") from None
+    if not isinstance(old, dict) or old.get("scenario") not in RUNNERS or "inputs" not in old or "params" not in old:
+        raise UsageError(f"replay: {args.file!r} has no scenario/inputs/params of a neuroelbow "
+                         f"isometric, flex or sweep result")
+    try:
+        params = ModelParams.from_dict(old["params"])
+    except ParameterError as e:
+        raise UsageError(f"replay: {args.file!r}: {e}") from None
+    params, plant = _model(mjcf=old.get("mjcf"), params=params)
+    if old.get("version") != __version__:
+        _log(f"replay: the file was written by neuroelbow {old.get('version')}, this is {__version__}")
+    new, _ = RUNNERS[old["scenario"]](old["inputs"], params, plant)
+    new.update(inputs=old["inputs"], **_meta(params, old.get("mjcf")))
+    _print_scenario(new)
+    # compare through JSON so both sides have the same types (tuples -> lists etc.)
+    diffs = _diff(json.loads(json.dumps(old)), json.loads(json.dumps(new)))
+    if args.json:
+        write_json_atomic(_out_path(args.json, "--json"), new)
+    if diffs:
+        print(f"replay DIFFERS from {args.file} in {len(diffs)} value(s); first: {diffs[0]}")
+        return 1
+    print(f"replay identical to {args.file} (every number, bit for bit)")
+    return 0
+
+
+RRD_MAGIC = b"RRF2"
+
+
+def check_rrd(path: str) -> Path:
+    """The path of a readable rerun recording, or a UsageError naming what is wrong."""
+    p = Path(path)
+    if not p.exists():
+        raise UsageError(f"view: recording {path!r} does not exist")
+    if not p.is_file():
+        raise UsageError(f"view: {path!r} is not a file")
+    try:
+        with p.open("rb") as f:
+            head = f.read(4)
+    except OSError as e:
+        raise UsageError(f"view: recording {path!r} cannot be read ({e.strerror})") from None
+    if head != RRD_MAGIC:
+        raise UsageError(f"view: {path!r} is not a rerun recording (.rrd files start with {RRD_MAGIC!r})")
+    return p
+
+
+def cmd_view(args) -> int:
+    import subprocess
+
+    p = check_rrd(args.file)
+    # the viewer shipped with the installed rerun-sdk (its `rerun` entry point)
+    return subprocess.call([sys.executable, "-m", "rerun", str(p)])
+
+
+def cmd_demo(args) -> int:
+    from .io import write_json_atomic
+
+    outdir = Path(args.out)
+    if outdir.exists() and not outdir.is_dir():
+        raise UsageError(f"--out {args.out!r} exists and is not a directory")
+    outdir.mkdir(parents=True, exist_ok=True)
+    params, plant = _model()
+    t0 = time.perf_counter()
+    print("neuroelbow demo: the paper's isometric experiment at low force (Fig. 3)")
+    iso_in = {"excitation": None, "target_mvc_pct": [2.0, 5.0, 10.0, 20.0, 40.0], "trials": 20,
+              "duration_s": 3.0, "discard_s": 1.0, "seed": 0}
+    iso, _ = run_isometric_inputs(iso_in, params, plant)
+    iso.update(inputs=iso_in, **_meta(params, None))
+    _print_isometric(iso)
+    written = [write_json_atomic(outdir / "isometric.json", iso)]
+    print("\nslow flexion 40 -> 80 deg at 5 deg/s against 1 N m constant resistance, 10 trials")
+    flex_in = {"amplitude_deg": 40.0, "start_deg": 40.0, "field": "constant", "cocontraction_pct_mvc": 2.0,
+               "feedback": True, "trials": 10, "seed": 0, "speed_deg_s": 5.0, "resistance_nm": 1.0}
+    flex, _ = run_flex_inputs(flex_in, params, plant)
+    flex.update(inputs=flex_in, **_meta(params, None))
+    _print_scenario(flex)
+    written.append(write_json_atomic(outdir / "flex.json", flex))
+    from viz.plots import plot_fig3
+
+    plot_fig3(iso, outdir / "fig3.png")
+    written.append(outdir / "fig3.png")
+    print(f"\ndone in {time.perf_counter() - t0:.1f} s; outputs:")
+    for w in written:
+        print(f"  {w.resolve()}")
+    return 0
 
 
 def cmd_bench(args) -> int:
@@ -314,19 +492,36 @@ def cmd_bench(args) -> int:
 
 
 def cmd_params(args) -> int:
-    from .params import describe
+    from .params import ModelParams, describe
 
-    rows = describe()
+    params = load_params_file(args.params) if args.params else ModelParams()
+    rows = describe(params)
     w = max(len(r[0]) for r in rows)
+    print(f"{'name':<{w}}  {'value':>10} {'unit':<16} source")
     for name, value, unit, source in rows:
         print(f"{name:<{w}}  {value!s:>10} {unit:<16} {source}")
+    print("\nOverride any of these with --params FILE.toml, e.g.\n  [muscle]\n  tau_act_s = 0.05\n"
+          "  [pool]\n  isi_cv = 0.1")
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (and exit status 2), like every other error."""
+
+    def error(self, message):
+        self.exit(EXIT_USAGE, f"neuroelbow: error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="neuroelbow", description=__doc__)
+    p = _Parser(prog="neuroelbow", description="neuroelbow: force and movement "
+                                "variability of slow elbow movements (motor-unit pools, Hill muscles, MuJoCo)")
     p.add_argument("--version", action="version", version=f"neuroelbow {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
+
+    def model_opts(sp):
+        sp.add_argument("--params", help="TOML file (or result JSON) overriding model parameters; "
+                        "names as `neuroelbow params` prints them")
+        sp.add_argument("--mjcf", help="a forearm MJCF of your own (default: the packaged one)")
 
     iso = sub.add_parser("isometric", help="the paper's isometric experiment (Fig. 3)")
     iso.add_argument("--excitation", help="levels as excitations E in [0, 100], e.g. 2,5,10")
@@ -337,11 +532,8 @@ def build_parser() -> argparse.ArgumentParser:
     iso.add_argument("--seed", default="0", help="the run's seed (default 0)")
     iso.add_argument("--json", help="write results as JSON here")
     iso.add_argument("--plot", help="write the Fig. 3 PNG here")
+    model_opts(iso)
     iso.set_defaults(func=cmd_isometric)
-
-    demo = sub.add_parser("demo", help="the main job: isometric Fig. 3 at low force, headless")
-    demo.add_argument("--out", default="neuroelbow-demo", help="output directory (default ./neuroelbow-demo)")
-    demo.set_defaults(func=cmd_demo)
 
     def flex_common(sp):
         sp.add_argument("--amplitude", default="40", help="flexion amplitude in deg (default 40)")
@@ -352,6 +544,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--trials", default="10", help="trials per condition (default 10)")
         sp.add_argument("--seed", default="0", help="the run's seed (default 0)")
         sp.add_argument("--json", help="write results as JSON here")
+        model_opts(sp)
 
     flex = sub.add_parser("flex", help="slow elbow flexion at constant target speed")
     flex.add_argument("--speed", default="5", help="target speed in deg/s (default 5)")
@@ -366,12 +559,26 @@ def build_parser() -> argparse.ArgumentParser:
     flex_common(sweep)
     sweep.set_defaults(func=cmd_sweep)
 
+    rep = sub.add_parser("replay", help="re-run a result JSON and check the numbers are identical")
+    rep.add_argument("file", help="a JSON written by isometric, flex or sweep --json")
+    rep.add_argument("--json", help="write the replay's results here")
+    rep.set_defaults(func=cmd_replay)
+
+    view = sub.add_parser("view", help="open a saved .rrd recording in rerun's viewer")
+    view.add_argument("file", help="a recording written with --rrd")
+    view.set_defaults(func=cmd_view)
+
+    demo = sub.add_parser("demo", help="the main job: isometric Fig. 3 and a slow flexion, headless")
+    demo.add_argument("--out", default="neuroelbow-demo", help="output directory (default ./neuroelbow-demo)")
+    demo.set_defaults(func=cmd_demo)
+
     bench = sub.add_parser("bench", help="speed against this machine's floor")
     bench.add_argument("--json", help="write the numbers as JSON here")
     bench.add_argument("--no-cold", action="store_true", help="skip the cold/warm start subprocesses")
     bench.set_defaults(func=cmd_bench)
 
     prm = sub.add_parser("params", help="print every default parameter with unit and source")
+    prm.add_argument("--params", help="show the values after applying this TOML file")
     prm.set_defaults(func=cmd_params)
     return p
 

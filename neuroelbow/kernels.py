@@ -230,7 +230,7 @@ def muscles_step_trial(i, t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn,
             gamma = gv[u]
             lse = lm - lce - slack
             fse = ks[u] * lse * lse
-            fse = fse if lse > 0.0 else 0.0
+            fse = 0.0 if lse <= 0.0 else fse  # written so a NaN length stays NaN (the guard sees it)
             fiso = force_length(lce, mp)
             q = active_state(gamma, lce, mp)
             v = ce_velocity(fse / (q * fm[u]), q, fiso, lce, mp)

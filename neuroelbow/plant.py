@@ -63,7 +63,12 @@ class Plant:
     plant_params: PlantParams
 
     @classmethod
-    def load(cls, plant_params: PlantParams | None = None, path: str | os.PathLike | None = None) -> "Plant":
+    def load(cls, plant_params: PlantParams | None = None, path: str | os.PathLike | None = None, *,
+             timestep_s: float | None = None) -> "Plant":
+        """Compile the MJCF at path (default: the packaged forearm) and check it.
+
+        timestep_s overrides the MJCF's 1 ms step for MuJoCo and, since the muscles
+        step with ``plant.dt``, for the muscles too: for convergence checks only."""
         plant_params = plant_params or PlantParams()
         p = Path(path) if path is not None else default_mjcf_path()
         if not p.is_file():
@@ -71,14 +76,19 @@ class Plant:
         try:
             model = mujoco.MjModel.from_xml_path(str(p))
         except Exception as e:  # mujoco raises ValueError with the parser's message
-            raise MJCFError(f"MJCF file {str(p)!r} does not compile: {str(e).strip().splitlines()[0]}") from None
+            why = " ".join(str(e).split())  # MuJoCo's message, on one line
+            raise MJCFError(f"MJCF file {str(p)!r} does not compile: {why}") from None
         for kind, names in NAMES.items():
             for name in names:
                 if mujoco.mj_name2id(model, getattr(mujoco.mjtObj, f"mjOBJ_{kind.upper()}"), name) < 0:
                     raise MJCFError(f"MJCF file {str(p)!r} has no {kind} named {name!r}")
         if model.nq != 1 or model.nv != 1:
             raise MJCFError(f"MJCF file {str(p)!r} must have exactly one hinge (nq = nv = 1), has nq={model.nq}")
-        if abs(model.opt.timestep - 0.001) > 1e-12:
+        if timestep_s is not None:
+            if not (math.isfinite(timestep_s) and 1e-5 <= timestep_s <= 0.001):
+                raise MJCFError(f"timestep_s={timestep_s!r} must be in [1e-5, 1e-3] s")
+            model.opt.timestep = timestep_s
+        elif abs(model.opt.timestep - 0.001) > 1e-12:
             raise MJCFError(f"MJCF file {str(p)!r} has timestep {model.opt.timestep} s; the muscle model needs 0.001 s")
         plant = cls(model=model, path=p, plant_params=plant_params)
         lo, hi = plant.range_rad

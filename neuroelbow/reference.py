@@ -106,7 +106,7 @@ class Twin:
         tn[~rec] = np.inf
         n[~rec] = 0.0
         lse = lmtc - l - mus.lse_slack_m
-        fse = np.where(lse > 0, self.kse * lse * lse, 0.0)
+        fse = np.where(lse <= 0, 0.0, self.kse * lse * lse)
         fiso = force_length(l, p)
         q = active_state(g, l, p)
         v = ce_velocity(fse / (q * self.fmax), q, fiso, l, p)

@@ -1,0 +1,146 @@
+"""Numerical verification (issue 6): time-step convergence, the eccentric branch under
+fast lengthening, property-based checks, and the run-time guards."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from neuroelbow import engine
+from neuroelbow import kernels as K
+from neuroelbow.isometric import IsometricProtocol, run_isometric
+from neuroelbow.params import ModelParams, MuscleParams, PoolParams
+from neuroelbow.plant import Plant, default_mjcf_path
+from neuroelbow.pool import firing_rate, peak_forces, recruitment_thresholds
+
+
+def test_halving_the_time_step_barely_changes_isometric_statistics(params):
+    """Muscles and MuJoCo together at 0.5 ms instead of 1 ms, same seeds (paired).
+
+    Tolerances, from the error analysis rather than from the result: explicit Euler's
+    global error is O(dt).  The slowest-resolved dynamics is Ca2+ (dt / tau_act =
+    1.1 % per step), but mean gamma = c * mean nFR is the same in both discretisations
+    (the ODE is linear), so the mean force moves only through the q and
+    force-velocity nonlinearities: we allow 0.1 %.  The CV also feels the snapping of
+    discharge times to the step grid, which shifts each by < dt against an ISI SD of
+    >= 4.8 ms: we allow 1 % of the CV (relative).  Measured: 0.01 % and 0.2 %."""
+    protocol = IsometricProtocol(trials=20, duration_s=3.0, discard_s=1.0)
+    levels = [5.0, 12.8, 37.0]
+    outs = []
+    for dt in (0.001, 0.0005):
+        plant = Plant.load(params.plant, timestep_s=dt)
+        outs.append(run_isometric(params, plant, excitations=levels, protocol=protocol, seed=0)[0])
+    for a, b in zip(outs[0]["levels"], outs[1]["levels"]):
+        assert b["mean_force_n"]["mean"] == pytest.approx(a["mean_force_n"]["mean"], rel=1e-3)
+        assert b["cv_force_pct"]["mean"] == pytest.approx(a["cv_force_pct"]["mean"], rel=1e-2)
+
+
+@pytest.mark.parametrize("e", [0.0, 10.0, 60.0])
+def test_fast_imposed_lengthening_exercises_eccentric_branch_without_blowing_up(params, e):
+    """l_mtc lengthened at 0.5 m/s (12 rad/s at r = 0.04 m, far beyond any voluntary
+    elbow speed) for 40 ms, from rest and from active states: the units go eccentric,
+    some beyond the linear condition, and every state and force stays finite and
+    below F_ecc Fmax (plus the 1 ms Euler overshoot, bounded here by 2 Fmax)."""
+    keys = engine.trial_keys(0, 0, 0, [0], 2, 60)
+    ee = np.array([[e, e]])
+    lm = np.full((1, 2), 0.312)
+    st_, (rte, fmax, kse), mp = engine.build_state(params, keys, ee, lm)
+    force = np.zeros((1, 2))
+    ecc = lin = 0
+    for k in range(200):
+        stretch = 0.5 * max(0, min(k - 50, 40)) * 1e-3  # m
+        lmk = np.full((1, 2), 0.312) + stretch
+        fiso = np.array([[[K.force_length(x, mp) for x in st_.l[0, m]] for m in range(2)]])
+        q = np.array([[[K.active_state(g, x, mp) for g, x in zip(st_.g[0, m], st_.l[0, m])] for m in range(2)]])
+        lse = np.maximum(lmk[..., None] - st_.l - 0.170, 0)
+        f = kse * lse ** 2 / (q * fmax)
+        ecc += int((f > fiso).sum())
+        lin += int((f > fiso * (1 + 0.95 * 0.5)).sum())
+        K.step_muscles(k * 1e-3, 1e-3, ee, lmk, rte, fmax, kse, keys, mp, st_.g, st_.l, st_.n, st_.tn, st_.c,
+                       st_.out_f, st_.out_q, st_.out_s, force)
+        assert np.isfinite(st_.l).all() and np.isfinite(st_.g).all() and np.isfinite(force).all()
+        assert np.all(st_.out_f <= 2.0 * fmax)
+    assert ecc > 0 and lin > 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(q=st.floats(0.005, 1.0), lce_rel=st.floats(0.5, 1.5), a_rel=st.floats(0.05, 2.0),
+       f_ecc=st.floats(1.05, 3.0), sigma=st.floats(0.5, 5.0), f_lin=st.floats(0.5, 0.99))
+def test_force_velocity_properties_over_parameter_ranges(q, lce_rel, a_rel, f_ecc, sigma, f_lin):
+    """For any parameters in range: v is finite, v(F_isom) = 0, strictly increasing in f,
+    and continuous at F_isom and at the linear condition."""
+    m = dataclasses.replace(MuscleParams(), a_rel=a_rel, f_ecc=f_ecc, sigma=sigma, f_lin_frac=f_lin)
+    mp = K.pack_params(ModelParams(muscle=m))
+    lce = lce_rel * m.lce_opt_m
+    fiso = K.force_length(lce, mp)
+    f = np.concatenate([np.linspace(0, 3 * f_ecc * fiso, 400), [fiso]])
+    v = np.array([K.ce_velocity(x, q, fiso, lce, mp) for x in np.sort(f)])
+    assert np.isfinite(v).all()
+    assert K.ce_velocity(fiso, q, fiso, lce, mp) == 0.0
+    assert np.all(np.diff(v) >= 0) and v[-1] > v[0]
+    flin = fiso * (1 + f_lin * (f_ecc - 1))
+    for x in (fiso, flin):
+        h = 1e-9 * max(x, 1e-9)
+        lo, hi = K.ce_velocity(x - h, q, fiso, lce, mp), K.ce_velocity(x + h, q, fiso, lce, mp)
+        scale = max(abs(K.ce_velocity(2 * x, q, fiso, lce, mp)), 1e-12)
+        assert abs(hi - lo) < 1e-5 * scale
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 300), rr=st.floats(1.5, 500), rf=st.floats(1.5, 1000),
+       e=st.floats(0, 100), g=st.floats(0.1, 5), mfr=st.floats(1, 20), extra=st.floats(0.1, 80))
+def test_recruitment_properties_over_parameter_ranges(n, rr, rf, e, g, mfr, extra):
+    """Thresholds rise from exp(ln RR / n) to RR, forces sum to the total with ratio
+    RF^((n-1)/n), and recruited units fire in [mfr, FR_max], larger E never slower."""
+    pool = PoolParams(n_units=n, recruitment_range=rr, force_range=rf, rate_gain_pps=g, min_rate_pps=mfr,
+                      max_rate_pps=mfr + extra)
+    rte = recruitment_thresholds(pool)
+    assert np.all(np.diff(rte) > 0) and rte[-1] == pytest.approx(rr)
+    fm = peak_forces(pool)
+    assert fm.sum() == pytest.approx(pool.total_fmax_n) and fm[-1] / fm[0] == pytest.approx(rf ** ((n - 1) / n))
+    fr = firing_rate(e, rte, pool)
+    rec = e >= rte
+    assert np.all(fr[~rec] == 0)
+    assert np.all((fr[rec] >= mfr - 1e-12) & (fr[rec] <= pool.max_rate_pps + 1e-12))
+    assert np.all(firing_rate(e + 1.0, rte, pool) >= fr)
+
+
+def test_joint_leaving_its_range_stops_the_run_with_a_clear_error(params, tmp_path):
+    """An MJCF without joint limits and a strong flexor: the guard stops the run, naming
+    the trial, the time and the state."""
+    xml = default_mjcf_path().read_text().replace('limited="true"', 'limited="false"')
+    p = tmp_path / "nolimit.xml"
+    p.write_text(xml)
+    plant = Plant.load(params.plant, path=p)
+    keys = engine.trial_keys(0, 0, 0, [0, 1], 2, 60)
+    with pytest.raises(engine.SimulationError, match=r"trial 0 stopped at t = .* s with the joint leaving its range"):
+        engine.run(params, plant, keys, 3000, movement=_push(params, plant, 3000))
+
+
+def _push(params, plant, nsteps):
+    from neuroelbow.movement import Controller, Field, FlexionPlan, build_inputs
+
+    mv, _, _ = build_inputs(params, plant, FlexionPlan(start_deg=100, amplitude_deg=40, speed_deg_s=20),
+                            Controller(feedback=False), Field())
+    plan = np.zeros((4, nsteps))
+    plan[2] = 60.0  # 60 N m of feed-forward flexion torque: nothing holds the arm
+    return dataclasses.replace(mv, plan=plan)
+
+
+def test_nonfinite_state_stops_the_run_with_a_clear_error(params, plant, monkeypatch):
+    """A NaN in one unit's state (injected) stops that trial at once; NaN never reaches
+    the results."""
+    real = engine.build_state
+
+    def poisoned(*a, **k):
+        st_, consts, mp = real(*a, **k)
+        st_.l[1, 0, 5] = math.nan
+        return st_, consts, mp
+
+    monkeypatch.setattr(engine, "build_state", poisoned)
+    keys = engine.trial_keys(0, 0, 0, [0, 1], 2, 60)
+    with pytest.raises(engine.SimulationError, match=r"trial 1 stopped at t = 0.000 s with a non-finite state"):
+        engine.run(params, plant, keys, 100, excitation=np.array([[10.0, 0.0]]))

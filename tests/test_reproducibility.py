@@ -1,0 +1,91 @@
+"""Runs reproduce from their own output; outputs are written safely."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from neuroelbow.io import write_json_atomic
+
+
+def cli(*args, cwd):
+    env = dict(os.environ, RERUN_ANALYTICS="false")
+    return subprocess.run([sys.executable, "-m", "neuroelbow.cli", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=600)
+
+
+@pytest.mark.parametrize("args", [
+    ["isometric", "--target-mvc", "5", "--trials", "2", "--duration", "1", "--discard", "0.5", "--seed", "4"],
+    ["flex", "--speed", "10", "--amplitude", "20", "--trials", "2", "--resistance", "0.5", "--seed", "3"],
+])
+def test_replay_from_own_json_is_identical(tmp_path, args):
+    (tmp_path / "p.toml").write_text("[muscle]\ntau_act_s = 0.07\n[pool]\nisi_cv = 0.15\n")
+    p = cli(*args, "--params", "p.toml", "--json", "run.json", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    d = json.loads((tmp_path / "run.json").read_text())
+    assert d["params"]["muscle"]["tau_act_s"] == 0.07 and d["params"]["pool"]["isi_cv"] == 0.15
+    assert isinstance(d["seed"], int) and d["version"]
+    r = cli("replay", "run.json", "--json", "again.json", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "identical" in r.stdout
+    a = json.loads((tmp_path / "run.json").read_text())
+    b = json.loads((tmp_path / "again.json").read_text())
+    a.pop("wall_time_s"), b.pop("wall_time_s")
+    assert a == b
+    # --params taking the result JSON applies the same parameters
+    q = cli(*args, "--params", "run.json", "--json", "third.json", cwd=tmp_path)
+    assert q.returncode == 0, q.stderr
+    c = json.loads((tmp_path / "third.json").read_text())
+    c.pop("wall_time_s")
+    assert c["params"] == a["params"] and c.get("results", c.get("levels")) == a.get("results", a.get("levels"))
+
+
+def test_replay_detects_a_changed_number(tmp_path):
+    p = cli("flex", "--speed", "10", "--amplitude", "20", "--trials", "1", "--json", "run.json", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    d = json.loads((tmp_path / "run.json").read_text())
+    d["results"]["cv_speed_pct"]["mean"] += 1e-9
+    (tmp_path / "run.json").write_text(json.dumps(d))
+    r = cli("replay", "run.json", cwd=tmp_path)
+    assert r.returncode == 1 and "DIFFERS" in r.stdout and "cv_speed_pct" in r.stdout
+
+
+def test_ctrl_c_during_sweep_writes_finished_conditions_as_partial(tmp_path):
+    env = dict(os.environ, RERUN_ANALYTICS="false")
+    proc = subprocess.Popen([sys.executable, "-m", "neuroelbow.cli", "sweep", "--speeds", "10",
+                             "--resistances", "0,0.5,1,2,4,8,16,32", "--amplitude", "20", "--trials", "2",
+                             "--json", "s.json"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while time.time() < deadline:  # wait for the first finished condition
+        line = proc.stderr.readline()
+        if "conditions" in line and "done" in line:
+            break
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    d = json.loads((tmp_path / "s.json").read_text())
+    assert d["partial"] is True
+    assert 1 <= len(d["conditions"]) < 8
+    assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+
+
+def test_json_written_atomically_and_never_with_nan(tmp_path, monkeypatch):
+    target = tmp_path / "out.json"
+    target.write_text('{"old": true}')
+    with pytest.raises(ValueError, match="non-finite"):
+        write_json_atomic(target, {"a": {"b": [1.0, float("nan")]}})
+    assert json.loads(target.read_text()) == {"old": True}
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt  # an interruption in the middle of writing
+
+    monkeypatch.setattr(json, "dump", boom)
+    with pytest.raises(KeyboardInterrupt):
+        write_json_atomic(target, {"new": 1.0})
+    assert json.loads(target.read_text()) == {"old": True}
+    assert os.listdir(tmp_path) == ["out.json"]
