@@ -592,9 +592,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (UsageError, ParameterError, MJCFError, SimulationError, FileNotFoundError,
-            PermissionError, IsADirectoryError) as e:
+    except (UsageError, ParameterError, MJCFError, SimulationError) as e:
         print(f"neuroelbow: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as e:  # a file or directory the user named (permissions, full disk, ...)
+        where = f" {e.filename!r}" if getattr(e, "filename", None) else ""
+        print(f"neuroelbow: error:{where} {e.strerror or e}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("neuroelbow: interrupted", file=sys.stderr)

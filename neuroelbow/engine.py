@@ -31,12 +31,15 @@ class SimulationError(RuntimeError):
     """A trial reached a non-finite state or left the joint's range."""
 
 
-def trial_keys(seed: int, stream: int, conditions, trials, n_muscles: int, n_units: int) -> np.ndarray:
-    """Unit stream keys (T, M, U) uint64 for trials (conditions[t], trials[t]) of stream."""
-    conditions = np.broadcast_to(np.asarray(conditions, dtype=np.int64), np.shape(trials))
+def trial_keys(seed: int, stream, conditions, trials, n_muscles: int, n_units: int) -> np.ndarray:
+    """Unit stream keys (T, M, U) uint64 for trials (streams[t], conditions[t], trials[t]);
+    stream and conditions broadcast against trials."""
+    shape = np.shape(trials)
+    conditions = np.broadcast_to(np.asarray(conditions, dtype=np.int64), shape)
+    streams = np.broadcast_to(np.asarray(stream, dtype=np.int64), shape)
     keys = np.empty((len(conditions), n_muscles, n_units), dtype=np.uint64)
-    for t, (c, j) in enumerate(zip(conditions, np.asarray(trials))):
-        ss = np.random.SeedSequence(int(seed), spawn_key=(int(stream), int(c), int(j)))
+    for t, (s, c, j) in enumerate(zip(streams, conditions, np.asarray(trials))):
+        ss = np.random.SeedSequence(int(seed), spawn_key=(int(s), int(c), int(j)))
         keys[t] = ss.generate_state(n_muscles * n_units, dtype=np.uint64).reshape(n_muscles, n_units)
     return keys
 

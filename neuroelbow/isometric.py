@@ -68,10 +68,12 @@ def _trial_measures(res: engine.RunResult, k0: int):
 
 
 def _run_batch(params, plant, excitations, conds, stream, protocol, seed, progress=None, detail_trial=-1):
-    """Run len(excitations) levels x N trials in one batch; per-trial measures per level."""
+    """Run len(excitations) levels x N trials in one batch; per-trial measures per level.
+    stream: one stream for all levels, or one per level."""
     N = protocol.trials
     L = len(excitations)
-    keys = engine.trial_keys(seed, stream, np.repeat(conds, N), np.tile(np.arange(N), L),
+    streams = np.broadcast_to(np.asarray(stream), (L,))
+    keys = engine.trial_keys(seed, np.repeat(streams, N), np.repeat(conds, N), np.tile(np.arange(N), L),
                              2, params.pool.n_units)
     e = np.zeros((L * N, 2))
     e[:, 0] = np.repeat(excitations, N)
@@ -154,14 +156,17 @@ def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=
 def run_isometric(params: ModelParams, plant: Plant, *, excitations=None, target_mvc_pct=None,
                   protocol: IsometricProtocol | None = None, seed: int = 0, log=None,
                   detail_trial: int = -1) -> tuple[dict, engine.RunResult]:
-    """The isometric experiment; returns (the JSON-ready result dict, the run of the levels)."""
+    """The isometric experiment; returns (the JSON-ready result dict, the run of the levels).
+
+    In the run, trial t < len(levels) * trials belongs to level t // trials; with
+    excitation levels the MVC trials follow them in the same batch."""
     protocol = protocol or IsometricProtocol()
     if (excitations is None) == (target_mvc_pct is None):
         raise ParameterError("give exactly one of excitations or target %MVC levels")
-    mvc = measure_mvc(params, plant, protocol, seed)
-    if log:
-        log(f"MVC force {mvc:.1f} N (E = 100, {protocol.trials} trials)")
     if target_mvc_pct is not None:
+        mvc = measure_mvc(params, plant, protocol, seed)
+        if log:
+            log(f"MVC force {mvc:.1f} N (E = 100, {protocol.trials} trials)")
         targets = [float(x) for x in target_mvc_pct]
         exc, lv = calibrate(params, plant, targets, mvc, protocol, seed, log=log)
         res = None
@@ -169,10 +174,16 @@ def run_isometric(params: ModelParams, plant: Plant, *, excitations=None, target
             lv, res = _run_batch(params, plant, exc, np.arange(len(exc)), engine.STREAM_LEVELS,
                                  protocol, seed, detail_trial=detail_trial)
     else:
+        # the MVC trials join the levels' batch (same keys as measure_mvc's, so the same
+        # numbers), which saves a second pass over MuJoCo set-up and thread start-up
         exc = np.asarray(excitations, float)
         targets = [None] * exc.size
-        lv, res = _run_batch(params, plant, exc, np.arange(exc.size), engine.STREAM_LEVELS,
-                             protocol, seed, detail_trial=detail_trial)
+        lv, res = _run_batch(params, plant, np.append(exc, MVC_EXCITATION), np.append(np.arange(exc.size), 0),
+                             [engine.STREAM_LEVELS] * exc.size + [engine.STREAM_MVC], protocol, seed,
+                             detail_trial=detail_trial)
+        mvc = float(lv.pop()["mean"].mean())
+        if log:
+            log(f"MVC force {mvc:.1f} N (E = 100, {protocol.trials} trials, in the same batch)")
     levels = []
     for e, tgt, m in zip(exc, targets, lv):
         levels.append({
