@@ -187,14 +187,15 @@ def _print_isometric(out: dict) -> None:
 def _parse_flex_common(args) -> dict:
     if args.field not in FIELDS:
         raise UsageError(f"--field {args.field!r} is unknown; allowed: {', '.join(FIELDS)}")
-    if args.feedback not in ("on", "off"):
+    if args.feedback not in (None, "on", "off"):
         raise UsageError(f"--feedback {args.feedback!r} must be on or off")
     return {"amplitude_deg": _number(args.amplitude, "--amplitude", lo=0.0, lo_open=True),
             "start_deg": _number(args.start, "--start"),
             "field": args.field,
-            "cocontraction_pct_mvc": _number(args.cocontraction, "--cocontraction", lo=0.0, hi=100.0,
-                                             hi_open=True),
-            "feedback": args.feedback == "on",
+            # None: take the controller's value from the parameters (default or --params)
+            "cocontraction_pct_mvc": None if args.cocontraction is None else
+            _number(args.cocontraction, "--cocontraction", lo=0.0, hi=100.0, hi_open=True),
+            "feedback": None if args.feedback is None else args.feedback == "on",
             "trials": _positive_int(args.trials, "--trials"), "seed": _seed(args.seed)}
 
 
@@ -212,18 +213,21 @@ def parse_sweep(args) -> dict:
     return d
 
 
-def _flex_parts(inputs: dict, speed: float, resistance: float):
-    from .movement import Controller, Field, FlexionPlan
+def _flex_parts(inputs: dict, params, speed: float, resistance: float):
+    import dataclasses
+
+    from .movement import Field, FlexionPlan
 
     plan = FlexionPlan(speed_deg_s=speed, amplitude_deg=inputs["amplitude_deg"], start_deg=inputs["start_deg"])
-    ctl = Controller(cocontraction_pct_mvc=inputs["cocontraction_pct_mvc"], feedback=inputs["feedback"])
+    over = {k: inputs[k] for k in ("cocontraction_pct_mvc", "feedback") if inputs.get(k) is not None}
+    ctl = dataclasses.replace(params.controller, **over)
     return plan, ctl, Field(inputs["field"], resistance)
 
 
 def run_flex_inputs(inputs: dict, params, plant, *, detail_trial=-1):
     from .movement import run_flexion
 
-    plan, ctl, field = _flex_parts(inputs, inputs["speed_deg_s"], inputs["resistance_nm"])
+    plan, ctl, field = _flex_parts(inputs, params, inputs["speed_deg_s"], inputs["resistance_nm"])
     t0 = time.perf_counter()
     r, per, res = run_flexion(params, plant, plan, ctl, field, trials=inputs["trials"], seed=inputs["seed"],
                               detail_trial=detail_trial)
@@ -242,7 +246,7 @@ def run_sweep_inputs(inputs: dict, params, plant, *, record=None):
     from .movement import run_flexion
 
     speeds, levels = inputs["speeds_deg_s"], inputs["resistances_nm"]
-    parts = {(s, r): _flex_parts(inputs, s, r) for s in speeds for r in levels}
+    parts = {(s, r): _flex_parts(inputs, params, s, r) for s in speeds for r in levels}
     for plan, _, _ in parts.values():
         plan.validate(plant)
     conds = list(parts)
@@ -267,9 +271,9 @@ def run_sweep_inputs(inputs: dict, params, plant, *, record=None):
         partial = True
         _log(f"sweep: interrupted after {len(conditions)} of {len(conds)} conditions; keeping those")
     out = {"scenario": "sweep", "seed": inputs["seed"], "trials": inputs["trials"], "speeds_deg_s": speeds,
-           "resistances_nm": levels, "field": inputs["field"], "feedback": inputs["feedback"],
+           "resistances_nm": levels, "field": inputs["field"], "feedback": parts[conds[0]][1].feedback,
            "amplitude_deg": inputs["amplitude_deg"], "start_deg": inputs["start_deg"],
-           "cocontraction_pct_mvc": inputs["cocontraction_pct_mvc"], "partial": partial,
+           "cocontraction_pct_mvc": parts[conds[0]][1].cocontraction_pct_mvc, "partial": partial,
            "conditions": conditions, "wall_time_s": time.perf_counter() - t0}
     return out, kept
 
@@ -462,8 +466,8 @@ def cmd_demo(args) -> int:
     _print_isometric(iso)
     written = [write_json_atomic(outdir / "isometric.json", iso)]
     print("\nslow flexion 40 -> 80 deg at 5 deg/s against 1 N m constant resistance, 10 trials")
-    flex_in = {"amplitude_deg": 40.0, "start_deg": 40.0, "field": "constant", "cocontraction_pct_mvc": 2.0,
-               "feedback": True, "trials": 10, "seed": 0, "speed_deg_s": 5.0, "resistance_nm": 1.0}
+    flex_in = {"amplitude_deg": 40.0, "start_deg": 40.0, "field": "constant", "cocontraction_pct_mvc": None,
+               "feedback": None, "trials": 10, "seed": 0, "speed_deg_s": 5.0, "resistance_nm": 1.0}
     flex, _ = run_flex_inputs(flex_in, params, plant)
     flex.update(inputs=flex_in, **_meta(params, None))
     _print_scenario(flex)
@@ -501,7 +505,7 @@ def cmd_params(args) -> int:
     for name, value, unit, source in rows:
         print(f"{name:<{w}}  {value!s:>10} {unit:<16} {source}")
     print("\nOverride any of these with --params FILE.toml, e.g.\n  [muscle]\n  tau_act_s = 0.05\n"
-          "  [pool]\n  isi_cv = 0.1")
+          "  [controller]\n  delay_s = 0.15")
     return 0
 
 
@@ -539,8 +543,8 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--amplitude", default="40", help="flexion amplitude in deg (default 40)")
         sp.add_argument("--start", default="40", help="start angle in deg of flexion (default 40)")
         sp.add_argument("--field", default="constant", help="resistive field: constant|viscous|none (default constant)")
-        sp.add_argument("--cocontraction", default="2", help="co-contraction in %%MVC (default 2)")
-        sp.add_argument("--feedback", default="on", help="delayed feedback on|off (default on)")
+        sp.add_argument("--cocontraction", help="co-contraction in %%MVC (default: controller.cocontraction_pct_mvc = 2)")
+        sp.add_argument("--feedback", help="delayed feedback on|off (default: controller.feedback = on)")
         sp.add_argument("--trials", default="10", help="trials per condition (default 10)")
         sp.add_argument("--seed", default="0", help="the run's seed (default 0)")
         sp.add_argument("--json", help="write results as JSON here")

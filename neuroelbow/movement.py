@@ -24,7 +24,7 @@ import numpy as np
 from . import engine
 from . import kernels as K
 from . import measures as M
-from .params import ModelParams, ParameterError
+from .params import ControllerParams, ModelParams, ParameterError
 from .plant import Plant
 
 FIELDS = {"none": K.FIELD_NONE, "constant": K.FIELD_CONSTANT, "viscous": K.FIELD_VISCOUS}
@@ -102,39 +102,9 @@ class FlexionPlan:
         return theta, w, a
 
 
-@dataclass(frozen=True)
-class Controller:
-    """The nervous system's stand-in.
-
-    Defaults and why:
-    * cocontraction_pct_mvc = 2: slow unloaded movements are made with low, roughly
-      balanced activity of both muscles; 2 %MVC is the low end of the paper's range.
-    * feedback delay 60 ms: the long-latency (transcortical) stretch response of the
-      elbow flexors arrives at ~50-70 ms; visual feedback would be ~150 ms.
-    * kp = 6 N m/rad, kd = 0.5 N m s/rad: of the order of the elbow's reflex stiffness
-      at low activation (a few to ~10 N m/rad).  Measured (4 trials, 10 deg/s, no ISI
-      noise): kp = 1 lets the co-contracted muscles' force-velocity braking drag the
-      arm to 5.4 deg/s and 12 deg short; kp = 3 reaches 9.4 deg/s and -1.9 deg; kp = 6
-      9.9 deg/s and -0.6 deg, and with noise its speed CV (33 %) is no lower than with
-      kp = 3 (35 %) or 10 (36 %): the delayed loop corrects drift but not the motor
-      units' fast force fluctuations, so it does not hide them.
-    """
-
-    cocontraction_pct_mvc: float = 2.0
-    feedback: bool = True
-    kp_nm_per_rad: float = 6.0
-    kd_nms_per_rad: float = 0.5
-    delay_s: float = 0.060
-
-    def validate(self):
-        if not (math.isfinite(self.cocontraction_pct_mvc) and 0 <= self.cocontraction_pct_mvc < 100):
-            raise ParameterError(f"cocontraction {self.cocontraction_pct_mvc!r} %MVC must be in [0, 100)")
-        if not (math.isfinite(self.delay_s) and 0 <= self.delay_s <= 1.0):
-            raise ParameterError(f"feedback delay {self.delay_s!r} s must be in [0, 1]")
-        for n in ("kp_nm_per_rad", "kd_nms_per_rad"):
-            v = getattr(self, n)
-            if not (math.isfinite(v) and v >= 0):
-                raise ParameterError(f"{n}={v!r} must be >= 0")
+# The controller's parameters live with the model's (params.py), so a TOML file sets
+# them and every result JSON records them.
+Controller = ControllerParams
 
 
 @dataclass(frozen=True)
@@ -263,7 +233,6 @@ def run_flexion(params: ModelParams, plant: Plant, plan: FlexionPlan, ctl: Contr
                 trials: int, seed: int, condition: int = 0, detail_trial: int = -1, progress=None):
     """Run one flexion condition; returns (results dict, per-trial list, RunResult)."""
     plan.validate(plant)
-    ctl.validate()
     field.validate()
     if not isinstance(trials, int) or trials < 1:
         raise ParameterError(f"trials={trials!r} must be a positive integer")

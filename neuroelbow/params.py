@@ -21,6 +21,7 @@ __all__ = [
     "PoolParams",
     "MuscleParams",
     "PlantParams",
+    "ControllerParams",
     "ModelParams",
     "ParameterError",
     "describe",
@@ -132,16 +133,49 @@ class PlantParams(_Validated):
 
 
 @dataclass(frozen=True)
+class ControllerParams(_Validated):
+    """The movement controller standing for the nervous system (neuroelbow.movement).
+
+    Defaults and why:
+    * cocontraction_pct_mvc = 2: slow unloaded movements are made with low, roughly
+      balanced activity of both muscles; 2 %MVC is the low end of the paper's range.
+    * feedback delay 60 ms: the long-latency (transcortical) stretch response of the
+      elbow flexors arrives at ~50-70 ms; visual feedback would be ~150 ms.
+    * kp = 6 N m/rad, kd = 0.5 N m s/rad: of the order of the elbow's reflex stiffness
+      at low activation (a few to ~10 N m/rad).  Measured (4 trials, 10 deg/s, no ISI
+      noise): kp = 1 lets the co-contracted muscles' force-velocity braking drag the
+      arm to 5.4 deg/s and 12 deg short; kp = 3 reaches 9.4 deg/s and -1.9 deg; kp = 6
+      9.9 deg/s and -0.6 deg, and with noise its speed CV (33 %) is no lower than with
+      kp = 3 (35 %) or 10 (36 %): the delayed loop corrects drift but not the motor
+      units' fast force fluctuations, so it does not hide them.
+    """
+
+    cocontraction_pct_mvc: float = field(default=2.0, metadata=_meta(
+        "%MVC", "DECISION: force of each muscle above what the plan's torque needs; low, balanced "
+        "activity of slow unloaded movement", 0, 100, hi_open=True))
+    feedback: bool = field(default=True, metadata=dict(
+        unit="", source="DECISION: delayed PD feedback on angle and speed error, on by default"))
+    kp_nm_per_rad: float = field(default=6.0, metadata=_meta(
+        "N m/rad", "DECISION: ~ elbow reflex stiffness at low activation; tracks 10 deg/s within 1 %", 0, 1000))
+    kd_nms_per_rad: float = field(default=0.5, metadata=_meta(
+        "N m s/rad", "DECISION: damping of the feedback loop", 0, 100))
+    delay_s: float = field(default=0.060, metadata=_meta(
+        "s", "DECISION: long-latency stretch response 50-70 ms (visual ~150 ms)", 0, 1))
+
+
+@dataclass(frozen=True)
 class ModelParams:
     """Everything a run needs besides the MJCF: one pool and one muscle law for both
-    muscles (the paper uses an equivalent pair), and the plant attachment."""
+    muscles (the paper uses an equivalent pair), the plant attachment, and the
+    movement controller."""
 
     pool: PoolParams = PoolParams()
     muscle: MuscleParams = MuscleParams()
     plant: PlantParams = PlantParams()
+    controller: ControllerParams = ControllerParams()
 
     def to_dict(self) -> dict:
-        return {g: dataclasses.asdict(getattr(self, g)) for g in ("pool", "muscle", "plant")}
+        return {g: dataclasses.asdict(getattr(self, g)) for g in GROUPS}
 
     @classmethod
     def from_dict(cls, data: dict, base: "ModelParams | None" = None) -> "ModelParams":
@@ -150,8 +184,8 @@ class ModelParams:
         base = base or cls()
         groups = {}
         for g, values in data.items():
-            if g not in ("pool", "muscle", "plant"):
-                raise ParameterError(f"unknown parameter group {g!r}; allowed: pool, muscle, plant")
+            if g not in GROUPS:
+                raise ParameterError(f"unknown parameter group {g!r}; allowed: {', '.join(GROUPS)}")
             if not isinstance(values, dict):
                 raise ParameterError(f"parameter group {g!r} must be a table of name = value")
             cur = getattr(base, g)
@@ -176,11 +210,14 @@ class ModelParams:
         return dataclasses.replace(base, **groups)
 
 
+GROUPS = ("pool", "muscle", "plant", "controller")
+
+
 def describe(params: ModelParams | None = None) -> list[tuple[str, object, str, str]]:
     """Rows (name, value, unit, source) for every parameter, in declaration order."""
     params = params or ModelParams()
     rows = []
-    for g in ("pool", "muscle", "plant"):
+    for g in GROUPS:
         obj = getattr(params, g)
         for f in fields(obj):
             rows.append((f"{g}.{f.name}", getattr(obj, f.name), f.metadata.get("unit", ""),
