@@ -63,14 +63,18 @@ def _positive_int(text, name: str) -> int:
     return v
 
 
-def _seed(text) -> int:
+def _index(text, name: str) -> int:
     try:
         v = int(str(text))
     except (TypeError, ValueError):
-        raise UsageError(f"--seed {text!r} is not a non-negative integer") from None
+        raise UsageError(f"{name} {text!r} is not a non-negative integer") from None
     if v < 0:
-        raise UsageError(f"--seed {text!r} must be a non-negative integer")
+        raise UsageError(f"{name} {text!r} must be a non-negative integer")
     return v
+
+
+def _seed(text) -> int:
+    return _index(text, "--seed")
 
 
 def _out_path(text: str | None, name: str):
@@ -308,6 +312,33 @@ def _print_scenario(out: dict) -> None:
             _print_flex(c["speed_deg_s"], c["resistance_nm"], out["field"], c["results"])
 
 
+# --- recordings (viz/, imported only when asked for) --------------------------------------
+def _parse_record(args, n_trials: int):
+    """(path, spawn, detail, trial) of the requested recording, or None."""
+    path = _out_path(getattr(args, "rrd", None), "--rrd")
+    spawn = bool(getattr(args, "spawn", False))
+    if path is None and not spawn:
+        return None
+    if args.detail not in ("full", "summary"):
+        raise UsageError(f"--detail {args.detail!r} must be full or summary")
+    trial = _index(args.trial, "--trial")
+    if trial >= n_trials:
+        raise UsageError(f"--trial {args.trial!r} must be < {n_trials} (the run's number of trials)")
+    return path, spawn, args.detail, trial
+
+
+def _record(rec, *, scenario, res, plant, mvc_force_n, info, plan=None):
+    from viz.record import write_recording
+
+    path, spawn, detail, trial = rec
+    t0 = time.perf_counter()
+    write_recording(path, scenario=scenario, res=res, trial=trial, plant=plant, mvc_force_n=mvc_force_n,
+                    info=info, plan=plan, detail=detail, spawn=spawn)
+    if path:
+        print(f"wrote {path} (trial {trial}, {detail} detail, {time.perf_counter() - t0:.1f} s to log); "
+              f"open it with: neuroelbow view {path}")
+
+
 # --- commands -----------------------------------------------------------------------------
 def _write_outputs(out, args):
     from .io import write_json_atomic
@@ -322,11 +353,15 @@ def cmd_isometric(args) -> int:
     inputs = parse_isometric(args)
     args.json_path = _out_path(args.json, "--json")
     ppath = _out_path(args.plot, "--plot")
+    nlev = len(inputs["excitation"] or inputs["target_mvc_pct"])
+    rec = _parse_record(args, nlev * inputs["trials"])
     params, plant = _model(args.params, args.mjcf)
-    out, _ = run_isometric_inputs(inputs, params, plant)
+    out, res = run_isometric_inputs(inputs, params, plant, detail_trial=rec[3] if rec else -1)
     out.update(inputs=inputs, **_meta(params, args.mjcf))
     _print_isometric(out)
     _write_outputs(out, args)
+    if rec:
+        _record(rec, scenario="isometric", res=res, plant=plant, mvc_force_n=out["mvc_force_n"], info=out)
     if ppath:
         from viz.plots import plot_fig3
 
@@ -335,14 +370,26 @@ def cmd_isometric(args) -> int:
     return 0
 
 
+def _flex_mvc(params, plant) -> float:
+    from .movement import inverse_table
+
+    return inverse_table(params, plant)[2]
+
+
 def cmd_flex(args) -> int:
     inputs = parse_flex(args)
     args.json_path = _out_path(args.json, "--json")
+    rec = _parse_record(args, inputs["trials"])
     params, plant = _model(args.params, args.mjcf)
-    out, _ = run_flex_inputs(inputs, params, plant)
+    out, res = run_flex_inputs(inputs, params, plant, detail_trial=rec[3] if rec else -1)
     out.update(inputs=inputs, **_meta(params, args.mjcf))
     _print_scenario(out)
     _write_outputs(out, args)
+    if rec:
+        plan = _flex_parts(inputs, params, inputs["speed_deg_s"], inputs["resistance_nm"])[0]
+        info = {k: v for k, v in out.items() if k != "per_trial"}
+        _record(rec, scenario="flex", res=res, plant=plant, mvc_force_n=_flex_mvc(params, plant), info=info,
+                plan=plan)
     return 0
 
 
@@ -350,11 +397,29 @@ def cmd_sweep(args) -> int:
     inputs = parse_sweep(args)
     args.json_path = _out_path(args.json, "--json")
     ppath = _out_path(args.plot, "--plot")
+    rec = _parse_record(args, inputs["trials"])
+    cond = None
+    if rec:
+        cond = (inputs["speeds_deg_s"][0], inputs["resistances_nm"][0])
+        if args.rrd_condition is not None:
+            cond = tuple(_float_list(args.rrd_condition, "--rrd-condition", lo=0.0))
+            if len(cond) != 2 or cond[0] not in inputs["speeds_deg_s"] or cond[1] not in inputs["resistances_nm"]:
+                raise UsageError(f"--rrd-condition {args.rrd_condition!r} must be SPEED,RESISTANCE from "
+                                 f"--speeds and --resistances")
+        if rec[3] != 0:
+            raise UsageError("sweep records trial 0 of the chosen condition; --trial is not used")
     params, plant = _model(args.params, args.mjcf)
-    out, _ = run_sweep_inputs(inputs, params, plant)
+    out, kept = run_sweep_inputs(inputs, params, plant, record=cond)
     out.update(inputs=inputs, **_meta(params, args.mjcf))
     _print_scenario(out)
     _write_outputs(out, args)
+    if rec and kept is not None:
+        plan = _flex_parts(inputs, params, *cond)[0]
+        info = {k: v for k, v in out.items() if k != "conditions"}
+        info["recorded_condition"] = next(c for c in out["conditions"]
+                                          if (c["speed_deg_s"], c["resistance_nm"]) == cond)
+        _record(rec, scenario="sweep", res=kept, plant=plant, mvc_force_n=_flex_mvc(params, plant), info=info,
+                plan=plan)
     if ppath and out["conditions"]:
         from viz.plots import plot_sweep
 
@@ -442,16 +507,16 @@ def check_rrd(path: str) -> Path:
 
 
 def cmd_view(args) -> int:
-    import subprocess
-
     p = check_rrd(args.file)
-    # the viewer shipped with the installed rerun-sdk (its `rerun` entry point)
-    return subprocess.call([sys.executable, "-m", "rerun", str(p)])
+    from viz.record import open_recording  # the viewer shipped with the installed rerun-sdk
+
+    return open_recording(p, wait=True).returncode or 0
 
 
 def cmd_demo(args) -> int:
     from .io import write_json_atomic
 
+    _parse_record(args, 10)  # check --rrd before the long part
     outdir = Path(args.out)
     if outdir.exists() and not outdir.is_dir():
         raise UsageError(f"--out {args.out!r} exists and is not a directory")
@@ -468,10 +533,15 @@ def cmd_demo(args) -> int:
     print("\nslow flexion 40 -> 80 deg at 5 deg/s against 1 N m constant resistance, 10 trials")
     flex_in = {"amplitude_deg": 40.0, "start_deg": 40.0, "field": "constant", "cocontraction_pct_mvc": None,
                "feedback": None, "trials": 10, "seed": 0, "speed_deg_s": 5.0, "resistance_nm": 1.0}
-    flex, _ = run_flex_inputs(flex_in, params, plant)
+    rec = _parse_record(args, flex_in["trials"])
+    flex, fres = run_flex_inputs(flex_in, params, plant, detail_trial=0 if rec else -1)
     flex.update(inputs=flex_in, **_meta(params, None))
     _print_scenario(flex)
     written.append(write_json_atomic(outdir / "flex.json", flex))
+    if rec:
+        plan = _flex_parts(flex_in, params, 5.0, 1.0)[0]
+        _record(rec, scenario="flex", res=fres, plant=plant, mvc_force_n=_flex_mvc(params, plant),
+                info={k: v for k, v in flex.items() if k != "per_trial"}, plan=plan)
     from viz.plots import plot_fig3
 
     plot_fig3(iso, outdir / "fig3.png")
@@ -488,6 +558,13 @@ def cmd_bench(args) -> int:
 
     jpath = _out_path(args.json, "--json")
     out = run_bench(log=print, cold=not args.no_cold)
+    from viz.record import time_logging  # the recording layer sits above the core
+
+    g = time_logging()
+    out.update({f"g_{k}": v for k, v in g.items()})
+    print(f"(g) one 20 s slow flexion: simulate (with per-unit detail) {g['simulate_s']:.3f} s; log it to .rrd "
+          f"at full detail {g['log_full_s']:.3f} s ({g['rrd_full_mb']:.0f} MB), summary {g['log_summary_s']:.3f} s "
+          f"({g['rrd_summary_mb']:.0f} MB)")
     out["version"] = __version__
     if jpath:
         write_json_atomic(jpath, out)
@@ -522,6 +599,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"neuroelbow {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
+    def rrd_opts(sp, trial=True):
+        sp.add_argument("--rrd", help="write a rerun recording of one trial here (open with `neuroelbow view`)")
+        sp.add_argument("--spawn", action="store_true", help="stream the recording to a live rerun viewer")
+        sp.add_argument("--detail", default="full", help="full (every motor unit) or summary (default full)")
+        sp.add_argument("--trial", default="0", help=argparse.SUPPRESS if not trial else
+                        "which trial to record, counted over all levels (default 0)")
+
     def model_opts(sp):
         sp.add_argument("--params", help="TOML file (or result JSON) overriding model parameters; "
                         "names as `neuroelbow params` prints them")
@@ -537,6 +621,7 @@ def build_parser() -> argparse.ArgumentParser:
     iso.add_argument("--json", help="write results as JSON here")
     iso.add_argument("--plot", help="write the Fig. 3 PNG here")
     model_opts(iso)
+    rrd_opts(iso)
     iso.set_defaults(func=cmd_isometric)
 
     def flex_common(sp):
@@ -554,6 +639,7 @@ def build_parser() -> argparse.ArgumentParser:
     flex.add_argument("--speed", default="5", help="target speed in deg/s (default 5)")
     flex.add_argument("--resistance", default="0", help="field level: N m (constant) or N m s/rad (viscous)")
     flex_common(flex)
+    rrd_opts(flex)
     flex.set_defaults(func=cmd_flex)
 
     sweep = sub.add_parser("sweep", help="slow flexion over speeds x resistances")
@@ -561,6 +647,8 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--resistances", default="0,0.5,1,2,4", help="field levels (default 0,0.5,1,2,4)")
     sweep.add_argument("--plot", help="write CV of speed vs resistance as PNG here")
     flex_common(sweep)
+    rrd_opts(sweep, trial=False)
+    sweep.add_argument("--rrd-condition", help="SPEED,RESISTANCE of the condition to record (default: the first)")
     sweep.set_defaults(func=cmd_sweep)
 
     rep = sub.add_parser("replay", help="re-run a result JSON and check the numbers are identical")
@@ -574,6 +662,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="the main job: isometric Fig. 3 and a slow flexion, headless")
     demo.add_argument("--out", default="neuroelbow-demo", help="output directory (default ./neuroelbow-demo)")
+    rrd_opts(demo, trial=False)
     demo.set_defaults(func=cmd_demo)
 
     bench = sub.add_parser("bench", help="speed against this machine's floor")

@@ -243,11 +243,17 @@ def run_flexion(params: ModelParams, plant: Plant, plan: FlexionPlan, ctl: Contr
     return summarize(per), per, res
 
 
+def realtime_flexion_inputs():
+    """(plan, controller, field) of the benchmark's 20 s slow flexion: 30 -> 120 deg at
+    5.1 deg/s (0.5 + 0.5 + 17 + 0.5 + 1.5 s) against 1 N m."""
+    plan = FlexionPlan(start_deg=30, amplitude_deg=90, speed_deg_s=90 / 17.5, ramp_s=0.5,
+                       hold_before_s=0.5, hold_after_s=1.5)
+    return plan, Controller(), Field("constant", 1.0)
+
+
 def realtime_factor_single_trial(params, plant, repeat=3):
     """Wall time of one closed-loop 20 s slow flexion (best of repeat) and its simulated time."""
-    plan = FlexionPlan(start_deg=30, amplitude_deg=90, speed_deg_s=90 / 17.5, ramp_s=0.5,
-                       hold_before_s=0.5, hold_after_s=1.5)  # 0.5 + 0.5 + 17 + 0.5 + 1.5 = 20 s
-    ctl, field = Controller(), Field("constant", 1.0)
+    plan, ctl, field = realtime_flexion_inputs()
     mv, nsteps, _ = build_inputs(params, plant, plan, ctl, field)
     keys = engine.trial_keys(0, engine.STREAM_FLEX, 0, [0], 2, params.pool.n_units)
     engine.run(params, plant, keys, 100, movement=mv)

@@ -88,3 +88,28 @@ def test_bad_flex_input_is_one_line_exit_2(tmp_path, args, needle):
     p = run_cli(*args, cwd=tmp_path)
     assert p.returncode == 2 and "Traceback" not in p.stderr and needle in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+def test_rrd_flags_write_verified_recordings(tmp_path):
+    """--rrd on isometric, flex and sweep writes a recording that rerun's own verifier accepts."""
+    import shutil
+
+    from viz.record import rerun_executable
+
+    runs = {
+        "iso.rrd": ["isometric", "--excitation", "10", "--trials", "2", "--duration", "0.5", "--discard", "0.1",
+                    "--trial", "1", "--detail", "summary"],
+        "flex.rrd": ["flex", "--speed", "10", "--amplitude", "20", "--trials", "1"],
+        "sweep.rrd": ["sweep", "--speeds", "10", "--resistances", "0,1", "--amplitude", "20", "--trials", "1",
+                      "--rrd-condition", "10,1"],
+    }
+    for name, args in runs.items():
+        p = run_cli(*args, "--rrd", name, cwd=tmp_path)
+        assert p.returncode == 0, p.stderr
+        assert f"wrote {name}" in p.stdout
+        v = subprocess.run([str(rerun_executable()), "rrd", "verify", name], cwd=tmp_path, capture_output=True,
+                           text=True, env=dict(os.environ, RERUN_ANALYTICS="false"), timeout=300)
+        assert v.returncode == 0, v.stdout + v.stderr
+    assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+    p = run_cli("flex", "--trial", "5", "--trials", "2", "--rrd", "x.rrd", cwd=tmp_path)
+    assert p.returncode == 2 and "--trial '5' must be < 2" in p.stderr
