@@ -1,6 +1,25 @@
 """neuroelbow: a motor-unit-pool, per-unit Hill-muscle elbow simulator on MuJoCo.
 
+The Python API (see README, "Python"):
+
+    import neuroelbow as ne
+    model = ne.Model()
+    iso = ne.isometric(model, target_mvc=[2, 5, 10], trials=20, seed=0)
+    iso.to_frame()
+
 The core (this package) imports neither rerun nor matplotlib; those live in ``viz``.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
+
+from .engine import ResourceError, SimulationError  # noqa: E402
+from .isometric import CalibrationError  # noqa: E402
+from .params import ModelParams, ParameterError  # noqa: E402
+from .plant import MJCFError  # noqa: E402
+from .scenarios import (  # noqa: E402
+    FIELDS, Field, FlexionResult, IsometricResult, Model, ReplayResult, SweepResult, flexion, isometric,
+    load_params, replay, sweep)
+
+__all__ = ["__version__", "Model", "ModelParams", "Field", "FIELDS", "isometric", "flexion", "sweep", "replay",
+           "load_params", "IsometricResult", "FlexionResult", "SweepResult", "ReplayResult", "ParameterError",
+           "SimulationError", "ResourceError", "CalibrationError", "MJCFError"]

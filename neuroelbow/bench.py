@@ -16,12 +16,14 @@ import subprocess
 import sys
 import tempfile
 import time
+import timeit
 
 import numpy as np
 
 from . import engine
 from . import kernels as K
 from .isometric import IsometricProtocol, run_isometric
+from .movement import realtime_factor_single_trial, realtime_flexion_inputs
 from .params import ModelParams
 from .plant import Plant, mj_step_address
 
@@ -36,12 +38,33 @@ def _mj_steps(fn, model_addr, data_addrs, nsteps):
 
 
 def _best(f, repeat=3):
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t)
-    return min(ts)
+    """Best wall time of repeat calls (timeit.repeat, one call each)."""
+    return min(timeit.repeat(f, number=1, repeat=repeat))
+
+
+def time_logging(repeat: int = 5) -> dict:
+    """(g) Wall time (best of repeat) of simulating one closed-loop 20 s slow flexion
+    with per-unit detail, and of logging it at full and at summary detail to an .rrd
+    (the viewer layer, viz.record, imported here only)."""
+    from viz.record import write_recording
+
+    from .scenarios import Field, Model, flexion
+
+    model = Model()
+    plan, _, field = realtime_flexion_inputs()
+    kw = dict(speed_deg_s=plan.speed_deg_s, amplitude_deg=plan.amplitude_deg, start_deg=plan.start_deg,
+              field=Field(field.kind, field.level), trials=1, seed=0, detail_trial=0)
+    fx = flexion(model, **kw)
+    out = {"simulate_s": _best(lambda: flexion(model, **kw), repeat),
+           "sim_duration_s": fx.raw.hist.shape[2] * fx.raw.dt}
+    with tempfile.TemporaryDirectory() as d:
+        for detail in ("full", "summary"):
+            path = os.path.join(d, f"{detail}.rrd")
+            out[f"log_{detail}_s"] = _best(lambda: write_recording(
+                path, scenario="flex", res=fx.raw, trial=0, plant=model.plant, mvc_force_n=model.static_mvc_force_n,
+                info={}, plan=fx.plan, detail=detail), repeat)
+            out[f"rrd_{detail}_mb"] = os.path.getsize(path) / 1e6
+    return out
 
 
 def run_bench(log=print, repeat: int = 5, cold: bool = True) -> dict:
@@ -77,8 +100,8 @@ def run_bench(log=print, repeat: int = 5, cold: bool = True) -> dict:
     t_mj = min(t_mj_loop, t_mj_batch)
     e = np.zeros((ntrials, 2))
     e[:, 0] = np.repeat(list(BENCH_EXCITATIONS) + [100.0], protocol.trials)
-    keys = engine.trial_keys(0, 0, np.repeat(np.arange(L + 1), protocol.trials),
-                             np.tile(np.arange(protocol.trials), L + 1), 2, params.pool.n_units)
+    keys = engine.trial_keys(0, engine.STREAM_LEVELS, np.tile(np.arange(protocol.trials), L + 1), 2,
+                             params.pool.n_units)
     lm = np.full((ntrials, 2), params.muscle.l_mtc_ref_m)
     fh = np.zeros((ntrials, 2, nsteps))
 
@@ -121,13 +144,18 @@ def run_bench(log=print, repeat: int = 5, cold: bool = True) -> dict:
     }
 
     # (e) one closed-loop 20 s slow flexion
-    from .movement import realtime_factor_single_trial
 
     wall, sim = realtime_factor_single_trial(params, plant, repeat=repeat)
     out["e_flexion_wall_s"] = wall
     out["e_flexion_sim_s"] = sim
     out["e_realtime_factor"] = sim / wall
     log(f"(e) one 20 s slow flexion: {wall:.3f} s wall -> {sim / wall:.0f}x real time")
+
+    g = time_logging(repeat=repeat)
+    out.update({f"g_{k}": v for k, v in g.items()})
+    log(f"(g) one 20 s slow flexion: simulate (with per-unit detail) {g['simulate_s']:.3f} s; log it to .rrd "
+        f"at full detail {g['log_full_s']:.3f} s ({g['rrd_full_mb']:.0f} MB), summary {g['log_summary_s']:.3f} s "
+        f"({g['rrd_summary_mb']:.0f} MB)")
 
     if cold:
         cmd = [sys.executable, "-m", "neuroelbow.cli", "isometric", "--excitation", "20"]

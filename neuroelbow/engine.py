@@ -4,42 +4,108 @@ Layers (nengo's habit): :mod:`neuroelbow.params` says what the model *is*,
 :func:`build_state` *builds* it into (trial x muscle x unit) arrays, and
 :func:`run` *runs* it through :func:`neuroelbow.kernels.simulate`.
 
-Randomness: one seed per run.  Trial j of condition c in stream s gets
-``SeedSequence(seed, spawn_key=(s, c, j))``, whose words are the 64-bit keys of its
-units' counter-based streams.  A trial's draws therefore depend only on
-(seed, s, c, j), not on batch size, order or thread count.
+Randomness: one seed per run.  Trial j in stream s gets
+``SeedSequence(seed, spawn_key=(s, j))``, whose words are the 64-bit keys of its
+units' counter-based streams.  A trial's draws therefore depend only on (seed, s, j):
+not on batch size, order, thread count, or which condition (level, speed, field) it
+belongs to.  Trial j of every condition of a scenario draws the same numbers (common
+random numbers), so differences between conditions carry no avoidable noise, and a
+condition run alone equals the same condition inside any larger run.
 """
 
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 
+import mujoco
 import numpy as np
 
 from . import kernels as K
-from .params import ModelParams
+from .params import ModelParams, ParameterError
 from .plant import Plant, mj_step_address
 from .pool import firing_rate
 
-__all__ = ["trial_keys", "build_state", "run", "RunResult", "SimulationError", "MovementInputs"]
+__all__ = ["trial_keys", "build_state", "run", "RunResult", "SimulationError", "MovementInputs",
+           "ResourceError", "estimate_run_bytes", "check_memory", "available_memory_bytes"]
 
-STREAM_LEVELS, STREAM_MVC, STREAM_CALIBRATION, STREAM_FLEX = 0, 1, 2, 3
+# streams: isometric levels (and their calibration, same keys), MVC trials, flexion
+STREAM_LEVELS, STREAM_MVC, STREAM_FLEX = 0, 1, 3
 
 
 class SimulationError(RuntimeError):
-    """A trial reached a non-finite state or left the joint's range."""
+    """A trial reached a non-finite state, left the joint's range, or MuJoCo warned."""
 
 
-def trial_keys(seed: int, stream, conditions, trials, n_muscles: int, n_units: int) -> np.ndarray:
-    """Unit stream keys (T, M, U) uint64 for trials (streams[t], conditions[t], trials[t]);
-    stream and conditions broadcast against trials."""
-    shape = np.shape(trials)
-    conditions = np.broadcast_to(np.asarray(conditions, dtype=np.int64), shape)
-    streams = np.broadcast_to(np.asarray(stream, dtype=np.int64), shape)
-    keys = np.empty((len(conditions), n_muscles, n_units), dtype=np.uint64)
-    for t, (s, c, j) in enumerate(zip(streams, conditions, np.asarray(trials))):
-        ss = np.random.SeedSequence(int(seed), spawn_key=(int(s), int(c), int(j)))
+class ResourceError(ParameterError):
+    """A run that would not fit in this machine's memory; the message names the
+    size and what to change."""
+
+
+# bytes per trial besides the recorded channels: one MjData of the 1-DOF forearm
+# (~20 kB, measured with sys.getsizeof-free accounting of its arena) and the
+# per-unit state (8 arrays of M x U); rounded up
+_PER_TRIAL_BYTES = 64 * 1024
+
+
+def available_memory_bytes() -> int | None:
+    """Memory the kernel says a new allocation can have (MemAvailable), or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _fmt_bytes(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB", "PB"):
+        if n < 1000 or unit == "PB":
+            return f"{n:.3g} {unit}"
+        n /= 1000.0
+    return f"{n:.3g} EB"
+
+
+def estimate_run_bytes(trials: int, nsteps: int, n_units: int, *, detail: bool = False,
+                       plan: bool = False) -> int:
+    """Peak bytes of a run of trials x nsteps: the recorded channels (NCHANNEL float64
+    per trial-step, plus 30 % for the measures' temporary copies), the per-trial
+    MjData and unit state, the one trial's per-unit detail if kept, and the
+    movement plan (4 rows plus the plan's own temporaries, ~12 float64 per step)."""
+    b = 1.3 * trials * nsteps * K.NCHANNEL * 8 + trials * _PER_TRIAL_BYTES
+    if detail:
+        b += nsteps * 2 * n_units * (8 + 8 + 1)
+    if plan:
+        b += 12 * nsteps * 8
+    return int(b)
+
+
+def check_memory(trials: int, nsteps: int, n_units: int, *, knob: str, detail: bool = False,
+                 plan: bool = False) -> None:
+    """Refuse (ResourceError) a run whose arrays would exceed the available memory,
+    before anything is allocated.  knob: what the user should change."""
+    need = estimate_run_bytes(trials, nsteps, n_units, detail=detail, plan=plan)
+    avail = available_memory_bytes()
+    if avail is not None and need > avail:
+        raise ResourceError(
+            f"this run needs about {_fmt_bytes(need)} of memory ({trials} trial(s) x {nsteps} steps x "
+            f"{K.NCHANNEL} channels), more than the {_fmt_bytes(avail)} available; {knob}")
+
+
+def trial_keys(seed: int, stream, trials, n_muscles: int, n_units: int) -> np.ndarray:
+    """Unit stream keys (T, M, U) uint64 for trials (streams[t], trials[t]); stream
+    broadcasts against trials (1-D)."""
+    trials = np.asarray(trials, dtype=np.int64).reshape(-1)
+    streams = np.broadcast_to(np.asarray(stream, dtype=np.int64), trials.shape)
+    keys = np.empty((trials.size, n_muscles, n_units), dtype=np.uint64)
+    for t, (s, j) in enumerate(zip(streams, trials)):
+        ss = np.random.SeedSequence(int(seed), spawn_key=(int(s), int(j)))
         keys[t] = ss.generate_state(n_muscles * n_units, dtype=np.uint64).reshape(n_muscles, n_units)
     return keys
 
@@ -127,7 +193,14 @@ def run(params: ModelParams, plant: Plant, keys: np.ndarray, nsteps: int, *,
     progress, if given, is called with the fraction done after each chunk."""
     if (excitation is None) == (movement is None):
         raise ValueError("give exactly one of excitation (isometric) or movement")
+    if plant.plant_params != params.plant:
+        # one source of truth: the plant was built from these parameters, or the
+        # hold angle and l_mtc reference would disagree between MuJoCo and the muscles
+        raise ValueError(f"the plant was loaded with {plant.plant_params}, but the run's parameters say "
+                         f"{params.plant}; load the plant from params.plant (neuroelbow.Model does)")
     T = keys.shape[0]
+    check_memory(T, int(nsteps), keys.shape[2], detail=0 <= detail_trial < T,
+                 knob="run fewer trials or shorter ones")
     isometric = excitation is not None
     r_f, r_e = plant.moment_arms_m
     theta_ref = math.radians(params.plant.theta_ref_deg)
@@ -177,16 +250,22 @@ def run(params: ModelParams, plant: Plant, keys: np.ndarray, nsteps: int, *,
     for k0 in range(0, int(nsteps), int(chunk_steps)):
         k1 = min(int(nsteps), k0 + int(chunk_steps))
         K.simulate(k0, k1, plant.dt, *args_mid)
+        _check_warnings(trials.datas, k0, k1, plant.dt, skip=err[:, 0] != K.ERR_NONE)
         if progress is not None:
             progress(k1 / nsteps)
     bad = np.flatnonzero(err[:, 0] != K.ERR_NONE)
     if bad.size:
         i = bad[0]
         k = int(err[i, 1])
-        what = ("a non-finite state (force + angle + speed = %r)" % err[i, 2]
-                if err[i, 0] == K.ERR_NONFINITE else
-                "the joint leaving its range (angle %.2f deg, range %.1f..%.1f deg)"
-                % (math.degrees(err[i, 2]), math.degrees(lo), math.degrees(hi)))
+        code = err[i, 0]
+        if code == K.ERR_NONFINITE:
+            what = "a non-finite state (force + angle + speed = %r)" % err[i, 2]
+        elif code == K.ERR_RESET:
+            what = ("MuJoCo resetting the joint from %.2f deg (a bad acceleration: the step was not "
+                    "integrated)" % math.degrees(err[i, 2]))
+        else:
+            what = ("the joint leaving its range (angle %.2f deg, range %.1f..%.1f deg)"
+                    % (math.degrees(err[i, 2]), math.degrees(lo), math.degrees(hi)))
         raise SimulationError(
             f"trial {i} stopped at t = {k * plant.dt:.3f} s with {what}; flexor force "
             f"{hist[i, K.CH_F_FLEX, k]:.4g} N, extensor force {hist[i, K.CH_F_EXT, k]:.4g} N "
@@ -195,3 +274,19 @@ def run(params: ModelParams, plant: Plant, keys: np.ndarray, nsteps: int, *,
     if detail_trial >= 0:
         detail = {"trial": detail_trial, "unit_force_n": det[0], "active_state": det[1], "spikes": det[2]}
     return RunResult(hist=hist, dt=plant.dt, detail=detail, keys=keys)
+
+
+def _check_warnings(datas, k0: int, k1: int, dt: float, skip) -> None:
+    """Turn any MuJoCo warning a trial's MjData counted into a SimulationError naming
+    the trial and the chunk (MuJoCo only counts warnings; it does not stop).  Trials
+    the compiled loop already stopped (skip) report their own, earlier cause."""
+    for i, d in enumerate(datas):
+        if skip[i]:
+            continue
+        for w in range(int(mujoco.mjtWarning.mjNWARNING)):
+            n = int(d.warning[w].number)
+            if n:
+                name = mujoco.mjtWarning(w).name
+                raise SimulationError(
+                    f"trial {i}: MuJoCo warned {name} ({n} time(s), info {int(d.warning[w].lastinfo)}) "
+                    f"between t = {k0 * dt:.3f} s and {k1 * dt:.3f} s; the run is not trustworthy")

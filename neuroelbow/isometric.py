@@ -16,10 +16,16 @@ import numpy as np
 
 from . import engine
 from .kernels import static_force
-from .params import ModelParams, ParameterError
+from .measures import mean_sd
+from .params import ModelParams, ParameterError, bad_value
 from .plant import Plant
 
-__all__ = ["IsometricProtocol", "run_isometric", "MVC_EXCITATION", "MORITZ_2005_CV"]
+__all__ = ["IsometricProtocol", "run_isometric", "MVC_EXCITATION", "MORITZ_2005_CV", "CalibrationError",
+           "resting_force_pct"]
+
+
+class CalibrationError(ParameterError):
+    """A %MVC target the calibration could not meet within its tolerance."""
 
 MVC_EXCITATION = 100.0
 
@@ -36,25 +42,36 @@ class IsometricProtocol:
     antagonist_excitation: float = 0.0
 
     def __post_init__(self):
-        if not isinstance(self.trials, int) or self.trials < 1:
-            raise ParameterError(f"trials={self.trials!r} must be a positive integer")
-        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
-            raise ParameterError(f"duration={self.duration_s!r} s must be a positive number")
-        if not (math.isfinite(self.discard_s) and 0 <= self.discard_s < self.duration_s):
-            raise ParameterError(f"discard={self.discard_s!r} s must be >= 0 and < duration ({self.duration_s} s)")
-        if not (math.isfinite(self.antagonist_excitation) and 0 <= self.antagonist_excitation <= 100):
-            raise ParameterError(f"antagonist excitation={self.antagonist_excitation!r} must be in [0, 100]")
+        if not isinstance(self.trials, int) or isinstance(self.trials, bool) or self.trials < 1:
+            raise bad_value("trials", self.trials, "must be a positive integer")
+        for name in ("duration_s", "discard_s", "antagonist_excitation"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise bad_value(name, v, "is not a finite number")
+        if not self.duration_s > 0:
+            raise bad_value("duration_s", self.duration_s, "must be > 0")
+        if self.discard_s < 0:
+            raise bad_value("discard_s", self.discard_s, "must be >= 0")
+        if self.discard_s >= self.duration_s:
+            raise bad_value("discard_s", self.discard_s, f"s must be less than duration_s ({self.duration_s:g} s)")
+        if not 0 <= self.antagonist_excitation <= 100:
+            raise bad_value("antagonist_excitation", self.antagonist_excitation, "must be in [0, 100]")
+
+    def validate(self, dt: float) -> None:
+        """Checks that need the time step: at least 2 kept samples per trial (an SD
+        needs two), and a run that fits in memory."""
+        kept = self.nsteps(dt) - self.first_kept(dt)
+        if kept < 2:
+            raise bad_value("discard_s", self.discard_s,
+                            f"s leaves {max(kept, 0)} sample(s) of the {self.duration_s:g} s trial at "
+                            f"{dt * 1e3:g} ms per step; at least 2 must be kept (discard <= "
+                            f"{(self.nsteps(dt) - 2) * dt:g} s)")
 
     def nsteps(self, dt: float) -> int:
         return int(round(self.duration_s / dt))
 
     def first_kept(self, dt: float) -> int:
         return int(round(self.discard_s / dt))
-
-
-def _stats(x: np.ndarray) -> dict:
-    x = np.asarray(x, float)
-    return {"mean": float(x.mean()), "sd": float(x.std(ddof=1)) if x.size > 1 else 0.0}
 
 
 def _trial_measures(res: engine.RunResult, k0: int):
@@ -67,14 +84,14 @@ def _trial_measures(res: engine.RunResult, k0: int):
             "angle_ptp": np.ptp(res.channel("angle_rad"), axis=1)}
 
 
-def _run_batch(params, plant, excitations, conds, stream, protocol, seed, progress=None, detail_trial=-1):
+def _run_batch(params, plant, excitations, stream, protocol, seed, progress=None, detail_trial=-1):
     """Run len(excitations) levels x N trials in one batch; per-trial measures per level.
-    stream: one stream for all levels, or one per level."""
+    stream: one stream for all levels, or one per level.  Trial j of every level
+    draws from (seed, stream, j): common random numbers across levels."""
     N = protocol.trials
     L = len(excitations)
     streams = np.broadcast_to(np.asarray(stream), (L,))
-    keys = engine.trial_keys(seed, np.repeat(streams, N), np.repeat(conds, N), np.tile(np.arange(N), L),
-                             2, params.pool.n_units)
+    keys = engine.trial_keys(seed, np.repeat(streams, N), np.tile(np.arange(N), L), 2, params.pool.n_units)
     e = np.zeros((L * N, 2))
     e[:, 0] = np.repeat(excitations, N)
     e[:, 1] = protocol.antagonist_excitation
@@ -87,13 +104,25 @@ def _run_batch(params, plant, excitations, conds, stream, protocol, seed, progre
 
 def measure_mvc(params: ModelParams, plant: Plant, protocol: IsometricProtocol, seed: int) -> float:
     """MVC force (N): mean flexor force at full excitation E = 100, over the protocol's trials."""
-    lv, _ = _run_batch(params, plant, np.array([MVC_EXCITATION]), np.array([0]), engine.STREAM_MVC,
-                       protocol, seed)
+    lv, _ = _run_batch(params, plant, np.array([MVC_EXCITATION]), engine.STREAM_MVC, protocol, seed)
     return float(lv[0]["mean"].mean())
 
 
+def resting_force_n(params: ModelParams) -> float:
+    """The flexor's force at E = 0 (N): every unit silent, active state at its resting
+    floor muscle.q0, in static equilibrium at l_mtc_ref.  No noise acts at E = 0, so
+    this is exactly the mean force of a trial at E = 0 and the floor of the
+    force-excitation curve."""
+    return float(static_force(0.0, params.muscle.l_mtc_ref_m, params))
+
+
+def resting_force_pct(params: ModelParams, mvc_n: float) -> float:
+    """resting_force_n as %MVC."""
+    return 100.0 * resting_force_n(params) / mvc_n
+
+
 def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=1e-2, max_iter=12):
-    """Excitations whose mean flexor force is targets_pct % of mvc_n.
+    """Excitations whose mean flexor force is targets_pct % of mvc_n, to rtol.
 
     Mean force rises monotonically with E, so f(E) = target is solved, on the
     experiment's own trials (common random numbers: the same seeds at every E, so
@@ -101,16 +130,32 @@ def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=
     level keeps a bracket; the next E is the secant (Illinois) point when both ends
     are known, else a Newton step using the slope of the static (noise-free) force
     curve, which also gives the first guess.  Levels stop once within rtol of their
-    target, or when their bracket is narrower than 1e-4 (a target inside a
-    recruitment step of the curve); only unfinished levels are re-run.
-    Returns (excitations, per-level measures of each accepted run)."""
+    target; only unfinished levels are re-run.  A level whose bracket narrows below
+    1e-4 without meeting rtol sits in a step of the curve (a motor unit's
+    recruitment: few units), and one still unmet after max_iter runs did not
+    converge; both raise CalibrationError rather than keep the last guess.
+
+    Targets below the resting force (E = 0, the floor of f) cannot be met and are
+    refused before anything runs.
+    Returns (excitations, per-level measures of each accepted run,
+    {"converged", "iterations", "max_error_pct"})."""
     targets = np.asarray(targets_pct, float) / 100.0 * mvc_n
     L = targets.size
+    floor_n = resting_force_n(params)
+    low = np.flatnonzero(targets * (1.0 + rtol) < floor_n)
+    if low.size:
+        i = int(low[0])
+        raise CalibrationError(
+            f"target {targets_pct[i]:g} %MVC lies below the resting force {100 * floor_n / mvc_n:.3g} %MVC "
+            f"(the force at E = 0, from the active-state floor muscle.q0); the lowest target that can be met "
+            f"within {100 * rtol:g} % is {100 * floor_n / mvc_n / (1 + rtol):.3g} %MVC",
+            name="target_mvc_pct", value=float(targets_pct[i]),
+            what=f"lies below the resting force {100 * floor_n / mvc_n:.3g} %MVC (the force at E = 0)")
     egrid = np.linspace(0.0, 100.0, 4001)
     fstat = static_force(egrid, params.muscle.l_mtc_ref_m, params)
     if (targets > fstat[-1] * 1.2).any():
         i = int(np.flatnonzero(targets > fstat[-1] * 1.2)[0])
-        raise ParameterError(f"target {targets_pct[i]} %MVC is not reachable with E <= 100")
+        raise CalibrationError(f"target {targets_pct[i]} %MVC is not reachable with E <= 100")
     slope = np.gradient(fstat, egrid)
     e = np.interp(targets, fstat, egrid)
     lo, hi = np.zeros(L), np.full(L, 100.0)
@@ -119,8 +164,10 @@ def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=
     accepted = [None] * L
     err = np.full(L, np.inf)
     active = np.arange(L)
+    iterations = 0
     for it in range(max_iter):
-        lv, _ = _run_batch(params, plant, e[active], active, engine.STREAM_LEVELS, protocol, seed)
+        iterations = it + 1
+        lv, _ = _run_batch(params, plant, e[active], engine.STREAM_LEVELS, protocol, seed)
         for j, i in enumerate(active):
             fe = lv[j]["mean"].mean() - targets[i]
             err[i] = fe / targets[i]
@@ -136,8 +183,17 @@ def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=
         if log:
             log(f"  calibration {it + 1}: {active.size} level(s), max |error| "
                 f"{100 * np.max(np.abs(err[active])):.3f} % of target")
-        done = (np.abs(err) <= rtol) | (hi - lo < 1e-4)
-        active = np.flatnonzero(~done)
+        met = np.abs(err) <= rtol
+        stuck = ~met & (hi - lo < 1e-4)
+        if stuck.any():
+            i = int(np.flatnonzero(stuck)[0])
+            raise CalibrationError(
+                f"calibration to {targets_pct[i]:g} %MVC did not converge: the force jumps across the target "
+                f"at E = {lo[i]:.5g}..{hi[i]:.5g} (a motor unit's recruitment step), the nearest mean force is "
+                f"{100 * (1 + err[i]) * targets[i] / mvc_n:.3g} %MVC ({100 * err[i]:+.2g} % of the target, "
+                f"allowed {100 * rtol:g} %); choose another target or more units (pool.n_units = "
+                f"{params.pool.n_units})")
+        active = np.flatnonzero(~met)
         if active.size == 0:
             break
         for i in active:
@@ -149,36 +205,51 @@ def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=
                 e[i] = min(max(cand, lo[i]), hi[i])
             if not lo[i] < e[i] < hi[i]:
                 e[i] = 0.5 * (lo[i] + hi[i])
+    if active.size:
+        i = int(active[np.argmax(np.abs(err[active]))])
+        raise CalibrationError(
+            f"calibration to {targets_pct[i]:g} %MVC did not converge in {max_iter} runs: the nearest mean "
+            f"force is {100 * (1 + err[i]) * targets[i] / mvc_n:.3g} %MVC ({100 * err[i]:+.2g} % of the "
+            f"target, allowed {100 * rtol:g} %)")
     exc = np.array([a[0] for a in accepted])
-    return exc, [a[1] for a in accepted]
+    info = {"converged": True, "iterations": iterations, "max_error_pct": float(100 * np.max(np.abs(err))),
+            "tolerance_pct": 100 * rtol}
+    return exc, [a[1] for a in accepted], info
 
 
 def run_isometric(params: ModelParams, plant: Plant, *, excitations=None, target_mvc_pct=None,
                   protocol: IsometricProtocol | None = None, seed: int = 0, log=None,
-                  detail_trial: int = -1) -> tuple[dict, engine.RunResult]:
-    """The isometric experiment; returns (the JSON-ready result dict, the run of the levels).
+                  detail_trial: int = -1) -> tuple[dict, engine.RunResult | None, list[dict]]:
+    """The isometric experiment; returns (the JSON-ready result dict, the run of the
+    levels (None for %MVC levels unless detail_trial is set), the per-trial measures
+    of each level: {"mean", "sd", "cv_pct", "torque", "hold", "angle_ptp"} arrays).
 
     In the run, trial t < len(levels) * trials belongs to level t // trials; with
     excitation levels the MVC trials follow them in the same batch."""
     protocol = protocol or IsometricProtocol()
+    protocol.validate(plant.dt)
     if (excitations is None) == (target_mvc_pct is None):
         raise ParameterError("give exactly one of excitations or target %MVC levels")
+    nlev = len(excitations if excitations is not None else target_mvc_pct)
+    engine.check_memory((nlev + 1) * protocol.trials, protocol.nsteps(plant.dt), params.pool.n_units,
+                        detail=detail_trial >= 0, knob="lower trials or duration_s (--trials, --duration)")
+    calibration = None
     if target_mvc_pct is not None:
         mvc = measure_mvc(params, plant, protocol, seed)
         if log:
             log(f"MVC force {mvc:.1f} N (E = 100, {protocol.trials} trials)")
         targets = [float(x) for x in target_mvc_pct]
-        exc, lv = calibrate(params, plant, targets, mvc, protocol, seed, log=log)
+        exc, lv, calibration = calibrate(params, plant, targets, mvc, protocol, seed, log=log)
         res = None
         if detail_trial >= 0:  # re-run the accepted levels (same seeds) to keep the traces
-            lv, res = _run_batch(params, plant, exc, np.arange(len(exc)), engine.STREAM_LEVELS,
-                                 protocol, seed, detail_trial=detail_trial)
+            lv, res = _run_batch(params, plant, exc, engine.STREAM_LEVELS, protocol, seed,
+                                 detail_trial=detail_trial)
     else:
         # the MVC trials join the levels' batch (same keys as measure_mvc's, so the same
         # numbers), which saves a second pass over MuJoCo set-up and thread start-up
         exc = np.asarray(excitations, float)
         targets = [None] * exc.size
-        lv, res = _run_batch(params, plant, np.append(exc, MVC_EXCITATION), np.append(np.arange(exc.size), 0),
+        lv, res = _run_batch(params, plant, np.append(exc, MVC_EXCITATION),
                              [engine.STREAM_LEVELS] * exc.size + [engine.STREAM_MVC], protocol, seed,
                              detail_trial=detail_trial)
         mvc = float(lv.pop()["mean"].mean())
@@ -189,12 +260,12 @@ def run_isometric(params: ModelParams, plant: Plant, *, excitations=None, target
         levels.append({
             "excitation": float(e),
             "target_mvc_pct": tgt,
-            "mean_force_n": _stats(m["mean"]),
-            "sd_force_n": _stats(m["sd"]),
-            "cv_force_pct": _stats(m["cv_pct"]),
+            "mean_force_n": mean_sd(m["mean"]),
+            "sd_force_n": mean_sd(m["sd"]),
+            "cv_force_pct": mean_sd(m["cv_pct"]),
             "mean_force_mvc_pct": float(100.0 * m["mean"].mean() / mvc),
-            "joint_torque_nm": _stats(m["torque"]),
-            "holding_torque_nm": _stats(m["hold"]),
+            "joint_torque_nm": mean_sd(m["torque"]),
+            "holding_torque_nm": mean_sd(m["hold"]),
             "max_joint_excursion_rad": float(m["angle_ptp"].max()),
         })
     out = {
@@ -205,6 +276,7 @@ def run_isometric(params: ModelParams, plant: Plant, *, excitations=None, target
         "discard_s": protocol.discard_s,
         "mvc_force_n": mvc,
         "antagonist_excitation": protocol.antagonist_excitation,
+        "calibration": calibration,
         "levels": levels,
     }
-    return out, res
+    return out, res, lv

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+import threading
 
 import numba
 import numpy as np
@@ -30,13 +32,36 @@ from numba.extending import intrinsic
 from .params import ModelParams
 from .pool import peak_forces, recruitment_thresholds, tendon_stiffness
 
+# Threading layer: a fork-safe one unless the user chose one.  numba's default on
+# Linux is GNU OpenMP, which aborts a child process that forks after a parallel run
+# ("fork() called from a process already using GNU OpenMP"), as multiprocessing and
+# Dask do.  "forksafe" picks TBB where it is installed, else numba's own workqueue.
+# workqueue is not thread-safe, so every parallel kernel is entered under one lock
+# (PARALLEL_LOCK): calls from several Python threads take turns instead of aborting.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "forksafe"
+PARALLEL_LOCK = threading.Lock()
+
 # One JIT policy for the package (numba-stats' habit): cached to disk so a second
 # process does not recompile, numpy error model (division by zero gives inf/nan
 # like NumPy rather than raising), and no GIL so MuJoCo threads may run alongside.
 jit = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True)
 # inner scalar kernels, inlined at numba IR level into their callers
 ijit = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True, inline="always")
-pjit = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True, parallel=True)
+
+
+def pjit(fn):
+    """A parallel kernel (prange over trials), entered under PARALLEL_LOCK.  Call it
+    from Python only; the compiled dispatcher is ``.dispatcher``."""
+    disp = numba.njit(cache=True, error_model="numpy", nogil=True, parallel=True)(fn)
+
+    @functools.wraps(fn)
+    def locked(*args):
+        with PARALLEL_LOCK:
+            return disp(*args)
+
+    locked.dispatcher = disp
+    return locked
 
 # --- indices into the constant vector mp -------------------------------------------------
 (P_C, P_TAU_ACT, P_TAU_REL, P_Q0, P_G, P_LAM, P_SLACK, P_LOPT, P_W, P_AREL, P_BREL,
@@ -54,7 +79,7 @@ CTRL_CONSTANT, CTRL_MOVEMENT = 0, 1
 FIELD_NONE, FIELD_CONSTANT, FIELD_VISCOUS = 0, 1, 2
 
 # --- error codes reported by simulate() -------------------------------------------------
-ERR_NONE, ERR_NONFINITE, ERR_RANGE = 0, 1, 2
+ERR_NONE, ERR_NONFINITE, ERR_RANGE, ERR_RESET = 0, 1, 2, 3
 
 
 def pack_params(params: ModelParams) -> np.ndarray:
@@ -109,10 +134,23 @@ def uniform01(key, counter):
 
 @ijit
 def std_normal(key, counter):
-    """Standard normal from draws 2*counter and 2*counter+1 of stream key (Box-Muller)."""
+    """Standard normal from draws 2*counter and 2*counter+1 of stream key (Box-Muller).
+    The ISI normals: counter < 2**61, so they use draw indices in [0, IDX_PHASE)."""
     u1 = uniform01(key, _TWO * counter)
     u2 = uniform01(key, _TWO * counter + _ONE)
     return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+
+
+# Each kind of draw has its own range of draw indices, so no two kinds ever share a
+# number: ISI normals use [0, 2**62) (two uniforms each), first-discharge phases
+# [2**62, 2**63); [2**63, 2**64) is reserved for further kinds.
+IDX_PHASE = np.uint64(1 << 62)
+
+
+@ijit
+def phase_uniform(key, counter):
+    """Uniform on (0, 1] for a unit's first-discharge phase: draw IDX_PHASE + counter."""
+    return uniform01(key, IDX_PHASE + counter)
 
 
 # ========================================================================================
@@ -209,7 +247,7 @@ def muscles_step_trial(i, t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn,
                 if tnu < t_end or tnu == np.inf:
                     fr = min(gain * (em - r) + mfr, frmax)
                     if tnu == np.inf:  # newly recruited: random first phase
-                        tnu = t + uniform01(kv[u], cnt[u]) / fr
+                        tnu = t + phase_uniform(kv[u], cnt[u]) / fr
                         cnt[u] += _ONE
                         nv[u] = 0.0
                     while tnu < t_end:
@@ -422,6 +460,15 @@ def simulate(k0, k1, dt, fn_step, model_addr, addrs, sens, r_flex, r_ext, theta_
                         det_s[k, m, u] = out_s[i, m, u]
             # numerical guards: stop this trial at the first bad state
             s = force[0] + force[1] + qpos[0] + qvel[0]
+            # MuJoCo's Euler step ends with qpos += dt * qvel (the new qvel); a step
+            # that breaks this identity was not integrated: MuJoCo reset the data
+            # (as it does on a bad acceleration, mjWARN_BADQACC)
+            jump = qpos[0] - (th + dt * qvel[0])
+            if math.isfinite(s) and abs(jump) > 1e-9 * (1.0 + abs(th)):
+                err[i, 0] = ERR_RESET
+                err[i, 1] = k
+                err[i, 2] = th
+                break
             if not math.isfinite(s):
                 err[i, 0] = ERR_NONFINITE
                 err[i, 1] = k
@@ -490,6 +537,6 @@ def static_force(excitation, lmtc, params: ModelParams) -> np.ndarray:
 
 @pjit
 def first_uniforms(keys, out):
-    """Draw 0 of each stream (flat uint64 keys): the first-discharge phases."""
+    """Phase draw 0 of each stream (flat uint64 keys): the first-discharge phases."""
     for i in prange(keys.shape[0]):
-        out[i] = uniform01(keys[i], np.uint64(0))
+        out[i] = phase_uniform(keys[i], np.uint64(0))

@@ -9,7 +9,16 @@ from __future__ import annotations
 import numpy as np
 from scipy import signal
 
-__all__ = ["lowpass_speed", "cv_pct", "peaks_per_s", "sparc", "ldlj"]
+__all__ = ["mean_sd", "lowpass_speed", "cv_pct", "peaks_per_s", "sparc", "ldlj"]
+
+
+def mean_sd(x) -> dict:
+    """{"mean", "sd"} of per-trial values: the mean, and the sample SD (ddof = 1)
+    across trials, which is undefined (None, JSON null) for a single trial."""
+    x = np.asarray(x, float)
+    if x.size == 0:
+        raise ValueError("mean and SD of no values")
+    return {"mean": float(x.mean()), "sd": float(x.std(ddof=1)) if x.size > 1 else None}
 
 
 def lowpass_speed(speed: np.ndarray, fs_hz: float, cutoff_hz: float = 20.0, order: int = 2) -> np.ndarray:

@@ -24,8 +24,8 @@ import numpy as np
 from . import engine
 from . import kernels as K
 from . import measures as M
-from .params import ControllerParams, ModelParams, ParameterError
-from .plant import Plant
+from .params import ControllerParams, ModelParams, ParameterError, bad_value
+from .plant import ANGLE_TOL_RAD, Plant
 
 FIELDS = {"none": K.FIELD_NONE, "constant": K.FIELD_CONSTANT, "viscous": K.FIELD_VISCOUS}
 
@@ -44,13 +44,23 @@ class FlexionPlan:
 
     def validate(self, plant: Plant) -> None:
         lo, hi = (math.degrees(x) for x in plant.range_rad)
-        if not (math.isfinite(self.speed_deg_s) and self.speed_deg_s > 0):
-            raise ParameterError(f"speed {self.speed_deg_s!r} deg/s must be > 0")
-        if not (math.isfinite(self.amplitude_deg) and self.amplitude_deg > 0):
-            raise ParameterError(f"amplitude {self.amplitude_deg!r} deg must be > 0")
-        if not (math.isfinite(self.start_deg) and lo <= self.start_deg):
-            raise ParameterError(f"start {self.start_deg!r} deg is outside the joint range {lo:.0f}..{hi:.0f} deg")
-        if self.start_deg + self.amplitude_deg > hi:
+        tol = math.degrees(ANGLE_TOL_RAD)
+        for name in ("speed_deg_s", "amplitude_deg", "start_deg", "ramp_s", "hold_before_s", "hold_after_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise bad_value(name, v, "is not a finite number")
+        if not self.speed_deg_s > 0:
+            raise bad_value("speed_deg_s", self.speed_deg_s, "must be > 0")
+        if not self.amplitude_deg > 0:
+            raise bad_value("amplitude_deg", self.amplitude_deg, "must be > 0")
+        if not (self.ramp_s > 0 and self.hold_before_s >= 0 and self.hold_after_s >= 0.2):
+            raise ParameterError(f"ramp_s must be > 0, hold_before_s >= 0 and hold_after_s >= 0.2 s "
+                                 f"(the final angle is measured over its last 0.2 s)")
+        if not lo - tol <= self.start_deg <= hi + tol:
+            raise ParameterError(f"start {self.start_deg!r} deg is outside the joint range {lo:.0f}..{hi:.0f} deg",
+                                 name="start_deg", value=self.start_deg,
+                                 what=f"is outside the joint range {lo:.0f}..{hi:.0f} deg")
+        if self.start_deg + self.amplitude_deg > hi + tol:
             raise ParameterError(
                 f"start {self.start_deg:g} deg + amplitude {self.amplitude_deg:g} deg = "
                 f"{self.start_deg + self.amplitude_deg:g} deg leaves the joint range {lo:.0f}..{hi:.0f} deg")
@@ -59,6 +69,10 @@ class FlexionPlan:
                 f"amplitude {self.amplitude_deg:g} deg at {self.speed_deg_s:g} deg/s leaves "
                 f"{self.constant_s:.2f} s at constant speed; at least 1 s is needed "
                 f"(amplitude >= {self.speed_deg_s * (1 + self.ramp_s):g} deg)")
+
+    def nsteps(self, dt: float) -> int:
+        """Samples of the plan (and of its run) at dt."""
+        return int(round(self.duration_s / dt)) + 1
 
     @property
     def constant_s(self) -> float:
@@ -75,7 +89,7 @@ class FlexionPlan:
 
     def sample(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Planned angle (rad), speed (rad/s), acceleration (rad/s^2) at t = k dt."""
-        n = int(round(self.duration_s / dt)) + 1
+        n = self.nsteps(dt)
         t = np.arange(n) * dt
         v = math.radians(self.speed_deg_s)
         tr = self.ramp_s
@@ -119,9 +133,12 @@ class Field:
 
     def validate(self):
         if self.kind not in FIELDS:
-            raise ParameterError(f"field {self.kind!r} is unknown; allowed: {', '.join(FIELDS)}")
-        if not (math.isfinite(self.level) and self.level >= 0):
-            raise ParameterError(f"resistance {self.level!r} must be >= 0")
+            raise ParameterError(f"field {self.kind!r} is unknown; allowed: {', '.join(FIELDS)}",
+                                 name="field", value=self.kind, what=f"is unknown; allowed: {', '.join(FIELDS)}")
+        if isinstance(self.level, bool) or not isinstance(self.level, (int, float)) or not math.isfinite(self.level):
+            raise bad_value("resistance_nm", self.level, "is not a finite number")
+        if self.level < 0:
+            raise bad_value("resistance_nm", self.level, "must be >= 0")
 
     def torque(self, omega: np.ndarray) -> np.ndarray:
         if self.kind == "constant":
@@ -143,8 +160,11 @@ def inverse_table(params: ModelParams, plant: Plant):
 def _inverse_table(params: ModelParams, r: float, lo: float, hi: float, nl: int = 25, nf: int = 1001):
     th_ref = math.radians(params.plant.theta_ref_deg)
     lref = params.muscle.l_mtc_ref_m
-    lmin = lref - r * (hi - th_ref) - 1e-3
-    lmax = lref + r * (th_ref - lo) + 1e-3
+    # both muscles' lengths over the whole range: the flexor shortens with flexion,
+    # the extensor lengthens, so the span is r times the larger excursion from theta_ref
+    span = r * max(hi - th_ref, th_ref - lo)
+    lmin = lref - span - 1e-3
+    lmax = lref + span + 1e-3
     lens = np.linspace(lmin, lmax, nl)
     egrid = np.concatenate([np.linspace(0, 5, 201)[:-1], np.linspace(5, 100, 381)])
     F = K.static_force(egrid[None, :], lens[:, None], params)  # (nl, ne)
@@ -159,12 +179,17 @@ def _inverse_table(params: ModelParams, r: float, lo: float, hi: float, nl: int 
     return table, np.array([lmin, lens[1] - lens[0], df]), mvc_ref
 
 
-def build_inputs(params, plant, plan: FlexionPlan, ctl: Controller, field: Field):
+def build_inputs(params, plant, plan: FlexionPlan, field: Field):
+    """The controller's inputs for plan against field, with params.controller (the
+    one source of the controller's constants).  Refuses a plan the muscles cannot
+    carry out: a torque beyond what either muscle delivers at full excitation."""
+    ctl = params.controller
     theta, w, a = plan.sample(plant.dt)
     table, grid, fmax_static = inverse_table(params, plant)
     tau = plant.inertia_kg_m2 * a + plant.damping_nms * w - field.torque(w) - plant.gravity_torque_nm(theta)
     planarr = np.stack([theta, w, tau, np.zeros_like(w)])
     f_cc = ctl.cocontraction_pct_mvc / 100.0 * fmax_static
+    _check_feasible(params, plant, theta, tau, f_cc, field)
     ctlv = np.array([ctl.kp_nm_per_rad, ctl.kd_nms_per_rad, f_cc, 0.0,
                      int(round(ctl.delay_s / plant.dt)), 1.0 if ctl.feedback else 0.0])
     fld = np.array([FIELDS[field.kind], field.level, math.radians(field.omega0_deg_s)])
@@ -179,6 +204,31 @@ def build_inputs(params, plant, plan: FlexionPlan, ctl: Controller, field: Field
     mv = engine.MovementInputs(plan=planarr, ctl=ctlv, inv_table=np.array(table), inv_grid=grid, field=fld,
                                theta0_rad=float(theta[0]), e_init=e_init)
     return mv, theta.size, fmax_static
+
+
+def _check_feasible(params, plant, theta, tau, f_cc, field):
+    """Each muscle must deliver its share of the plan's torque (above co-contraction)
+    at every angle with E <= 100: else the arm cannot follow the plan at all."""
+    r_f, r_e = plant.moment_arms_m
+    th_ref = math.radians(params.plant.theta_ref_deg)
+    lref = params.muscle.l_mtc_ref_m
+    idx = np.unique(np.linspace(0, theta.size - 1, 201).astype(int))
+    th, tq = theta[idx], tau[idx]
+    for name, r, sign, lm in (("flexor", r_f, 1.0, lref - r_f * (th - th_ref)),
+                              ("extensor", r_e, -1.0, lref + r_e * (th - th_ref))):
+        need = f_cc + np.maximum(sign * tq, 0.0) / r
+        fmax = K.static_force(100.0, lm, params)
+        over = np.flatnonzero(need > fmax)
+        if over.size:
+            k = int(over[np.argmax((need - fmax)[over])])
+            raise ParameterError(
+                f"the plan needs {sign * tq[k]:.3g} N m from the {name} at {math.degrees(th[k]):.0f} deg "
+                f"({need[k]:.0f} N with co-contraction), more than its {fmax[k]:.0f} N at full excitation "
+                f"({(fmax[k] - f_cc) * r:.3g} N m); lower the resistance ({field.kind} field, level "
+                f"{field.level:g}) or the co-contraction",
+                name="resistance_nm", value=field.level,
+                what=f"needs more {name} torque than the muscle delivers at full excitation "
+                     f"({(fmax[k] - f_cc) * r:.3g} N m at {math.degrees(th[k]):.0f} deg)")
 
 
 MEASURE_KEYS = ("cv_speed_pct", "mean_speed_deg_s", "speed_peaks_per_s", "sparc", "ldlj",
@@ -222,22 +272,22 @@ def trial_measures(res: engine.RunResult, plan: FlexionPlan, mvc_n: float, windo
 
 
 def summarize(per_trial: list[dict]) -> dict:
-    res = {}
-    for k in MEASURE_KEYS:
-        x = np.array([t[k] for t in per_trial])
-        res[k] = {"mean": float(x.mean()), "sd": float(x.std(ddof=1)) if x.size > 1 else 0.0}
-    return res
+    return {k: M.mean_sd([t[k] for t in per_trial]) for k in MEASURE_KEYS}
 
 
-def run_flexion(params: ModelParams, plant: Plant, plan: FlexionPlan, ctl: Controller, field: Field, *,
-                trials: int, seed: int, condition: int = 0, detail_trial: int = -1, progress=None):
-    """Run one flexion condition; returns (results dict, per-trial list, RunResult)."""
+def run_flexion(params: ModelParams, plant: Plant, plan: FlexionPlan, field: Field, *,
+                trials: int, seed: int, detail_trial: int = -1, progress=None):
+    """Run one flexion condition with params.controller; returns (results dict,
+    per-trial list, RunResult).  Trial j draws from (seed, STREAM_FLEX, j), whatever
+    the condition: every condition of a sweep shares its random numbers."""
     plan.validate(plant)
     field.validate()
-    if not isinstance(trials, int) or trials < 1:
-        raise ParameterError(f"trials={trials!r} must be a positive integer")
-    mv, nsteps, fmax_static = build_inputs(params, plant, plan, ctl, field)
-    keys = engine.trial_keys(seed, engine.STREAM_FLEX, condition, np.arange(trials), 2, params.pool.n_units)
+    if not isinstance(trials, int) or isinstance(trials, bool) or trials < 1:
+        raise bad_value("trials", trials, "must be a positive integer")
+    engine.check_memory(trials, plan.nsteps(plant.dt), params.pool.n_units, detail=detail_trial >= 0, plan=True,
+                        knob="lower trials, or the duration (amplitude / speed: a faster or shorter flexion)")
+    mv, nsteps, fmax_static = build_inputs(params, plant, plan, field)
+    keys = engine.trial_keys(seed, engine.STREAM_FLEX, np.arange(trials), 2, params.pool.n_units)
     res = engine.run(params, plant, keys, nsteps, movement=mv, detail_trial=detail_trial, progress=progress)
     per = trial_measures(res, plan, fmax_static)
     return summarize(per), per, res
@@ -253,9 +303,9 @@ def realtime_flexion_inputs():
 
 def realtime_factor_single_trial(params, plant, repeat=3):
     """Wall time of one closed-loop 20 s slow flexion (best of repeat) and its simulated time."""
-    plan, ctl, field = realtime_flexion_inputs()
-    mv, nsteps, _ = build_inputs(params, plant, plan, ctl, field)
-    keys = engine.trial_keys(0, engine.STREAM_FLEX, 0, [0], 2, params.pool.n_units)
+    plan, _, field = realtime_flexion_inputs()
+    mv, nsteps, _ = build_inputs(params, plant, plan, field)
+    keys = engine.trial_keys(0, engine.STREAM_FLEX, [0], 2, params.pool.n_units)
     engine.run(params, plant, keys, 100, movement=mv)
     best = np.inf
     for _ in range(repeat):

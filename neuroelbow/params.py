@@ -24,12 +24,24 @@ __all__ = [
     "ControllerParams",
     "ModelParams",
     "ParameterError",
+    "bad_value",
     "describe",
 ]
 
 
 class ParameterError(ValueError):
-    """A parameter value outside its allowed range; the message names it."""
+    """A value outside its allowed range, or a set-up the model cannot run; the
+    message names it.  ``name`` and ``value`` (when given) let the command line
+    name the flag the user typed instead of the API's argument."""
+
+    def __init__(self, message: str, *, name: str | None = None, value=None, what: str | None = None):
+        super().__init__(message)
+        self.name, self.value, self.what = name, value, what
+
+
+def bad_value(name: str, value, what: str) -> ParameterError:
+    """ParameterError "name=value what", e.g. bad_value("trials", 0, "must be a positive integer")."""
+    return ParameterError(f"{name}={value!r} {what}", name=name, value=value, what=what)
 
 
 def _check(name: str, value: float, lo: float, hi: float, *, lo_open=False, hi_open=False):

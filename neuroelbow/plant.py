@@ -8,10 +8,11 @@ joint range, and the inertia comes from the compiled model.
 from __future__ import annotations
 
 import ctypes
-import glob
+import ctypes.util
+import hashlib
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import mujoco
@@ -47,11 +48,29 @@ def default_mjcf_path() -> Path:
 
 
 def _mj_step_address() -> int:
-    libs = sorted(glob.glob(os.path.join(os.path.dirname(mujoco.__file__), "libmujoco.so*")))
-    if not libs:
-        raise RuntimeError("libmujoco shared library not found in the mujoco package")
-    lib = ctypes.CDLL(libs[0])
-    return ctypes.cast(lib.mj_step, ctypes.c_void_p).value
+    """The C address of MuJoCo's ``mj_step``, from the library the mujoco package
+    itself loaded.  Its extension module links libmujoco, so a symbol lookup in
+    that module's handle finds ``mj_step`` among its dependencies (dlsym searches
+    them), whatever the library file is called on this platform; the system's
+    libmujoco (ctypes.util.find_library) is the fallback."""
+    import mujoco._functions as mjf
+
+    cands = [getattr(mjf, "__file__", None), ctypes.util.find_library("mujoco")]
+    for c in cands:
+        if not c:
+            continue
+        try:
+            fn = ctypes.CDLL(c).mj_step
+        except (OSError, AttributeError):
+            continue
+        return ctypes.cast(fn, ctypes.c_void_p).value
+    raise RuntimeError("MuJoCo's mj_step was not found in the mujoco package's libraries")
+
+
+# angles read back from an MJCF may carry round-off (145 deg -> 144.99999 deg after
+# the degree/radian conversion in float): comparisons allow this much (1e-6 rad =
+# 5.7e-5 deg, far below any angle a user would state)
+ANGLE_TOL_RAD = 1e-6
 
 
 @dataclass
@@ -59,44 +78,91 @@ class Plant:
     """A compiled forearm model plus what the loop needs from it."""
 
     model: mujoco.MjModel
-    path: Path
+    path: Path | None
     plant_params: PlantParams
+    xml: str = field(default="", repr=False)  # the MJCF's text, as compiled
+
+    @property
+    def mjcf_sha256(self) -> str:
+        return hashlib.sha256(self.xml.encode()).hexdigest()
+
+    def mjcf_record(self, given: str | None = None) -> dict:
+        """What a result records of the MJCF: the path as given (None = packaged),
+        its content and the content's SHA-256, so a replay needs no file."""
+        return {"path": given, "sha256": self.mjcf_sha256, "xml": self.xml}
 
     @classmethod
     def load(cls, plant_params: PlantParams | None = None, path: str | os.PathLike | None = None, *,
-             timestep_s: float | None = None) -> "Plant":
-        """Compile the MJCF at path (default: the packaged forearm) and check it.
+             xml: str | None = None, timestep_s: float | None = None) -> "Plant":
+        """Compile the MJCF at path (default: the packaged forearm), or the MJCF text
+        xml, and check that it can serve as the forearm.
 
         timestep_s overrides the MJCF's 1 ms step for MuJoCo and, since the muscles
         step with ``plant.dt``, for the muscles too: for convergence checks only."""
         plant_params = plant_params or PlantParams()
-        p = Path(path) if path is not None else default_mjcf_path()
-        if not p.is_file():
-            raise MJCFError(f"MJCF file {str(p)!r} does not exist")
+        if xml is not None:
+            p = Path(path) if path is not None else None
+            where = "recorded MJCF" if p is None else f"MJCF {str(p)!r} (recorded content)"
+            text = xml
+        else:
+            p = Path(path) if path is not None else default_mjcf_path()
+            where = f"MJCF file {str(p)!r}"
+            if not p.is_file():
+                raise MJCFError(f"{where} does not exist")
+            try:
+                text = p.read_text()
+            except (OSError, UnicodeDecodeError) as e:
+                raise MJCFError(f"{where} cannot be read ({e.__class__.__name__})") from None
         try:
-            model = mujoco.MjModel.from_xml_path(str(p))
+            if xml is not None:
+                model = mujoco.MjModel.from_xml_string(text)
+            else:
+                model = mujoco.MjModel.from_xml_path(str(p))
         except Exception as e:  # mujoco raises ValueError with the parser's message
             why = " ".join(str(e).split())  # MuJoCo's message, on one line
-            raise MJCFError(f"MJCF file {str(p)!r} does not compile: {why}") from None
+            raise MJCFError(f"{where} does not compile: {why}") from None
         for kind, names in NAMES.items():
             for name in names:
                 if mujoco.mj_name2id(model, getattr(mujoco.mjtObj, f"mjOBJ_{kind.upper()}"), name) < 0:
-                    raise MJCFError(f"MJCF file {str(p)!r} has no {kind} named {name!r}")
-        if model.nq != 1 or model.nv != 1:
-            raise MJCFError(f"MJCF file {str(p)!r} must have exactly one hinge (nq = nv = 1), has nq={model.nq}")
+                    raise MJCFError(f"{where} has no {kind} named {name!r}")
+        if model.nq != 1 or model.nv != 1 or model.njnt != 1:
+            raise MJCFError(f"{where} must have exactly one joint, the hinge 'elbow' (nq = nv = 1), "
+                            f"has njnt={model.njnt}, nq={model.nq}")
+        j = model.joint("elbow")
+        if int(j.type[0]) != int(mujoco.mjtJoint.mjJNT_HINGE):
+            kind = mujoco.mjtJoint(int(j.type[0])).name.removeprefix("mjJNT_").lower()
+            raise MJCFError(f"{where}: joint 'elbow' is a {kind} joint; it must be a hinge")
+        if not model.jnt_limited[j.id]:
+            raise MJCFError(f"{where}: joint 'elbow' needs a range (limited), e.g. range=\"0 2.53\"")
+        lo, hi = (float(x) for x in j.range)
+        if not (-ANGLE_TOL_RAD <= lo < hi <= math.pi + ANGLE_TOL_RAD):
+            raise MJCFError(f"{where}: joint 'elbow' range {math.degrees(lo):.6g}..{math.degrees(hi):.6g} deg "
+                            f"must lie within 0..180 deg (0 = full extension)")
+        for name, sign in (("flexor", 1.0), ("extensor", -1.0)):
+            a = model.actuator(name)
+            if int(a.trntype[0]) != int(mujoco.mjtTrn.mjTRN_JOINT) or int(a.trnid[0]) != j.id:
+                raise MJCFError(f"{where}: actuator {name!r} must act on joint 'elbow'")
+            gear = float(a.gear[0])
+            if not (math.isfinite(gear) and gear * sign > 0):
+                want = "positive (it flexes)" if sign > 0 else "negative (it extends)"
+                raise MJCFError(f"{where}: actuator {name!r} has gear {gear:g}; its gear is the moment "
+                                f"arm in m and must be {want}")
         if timestep_s is not None:
             if not (math.isfinite(timestep_s) and 1e-5 <= timestep_s <= 0.001):
                 raise MJCFError(f"timestep_s={timestep_s!r} must be in [1e-5, 1e-3] s")
             model.opt.timestep = timestep_s
         elif abs(model.opt.timestep - 0.001) > 1e-12:
-            raise MJCFError(f"MJCF file {str(p)!r} has timestep {model.opt.timestep} s; the muscle model needs 0.001 s")
-        plant = cls(model=model, path=p, plant_params=plant_params)
+            raise MJCFError(f"{where} has timestep {model.opt.timestep} s; the muscle model needs 0.001 s")
+        if int(model.opt.integrator) != int(mujoco.mjtIntegrator.mjINT_EULER):
+            raise MJCFError(f"{where}: option integrator must be Euler (the muscles step with explicit "
+                            f"Euler at the same dt, and the reset guard relies on it)")
+        plant = cls(model=model, path=p, plant_params=plant_params, xml=text)
         lo, hi = plant.range_rad
         for nm in ("theta_ref_deg", "hold_angle_deg"):
             a = math.radians(getattr(plant_params, nm))
-            if not lo <= a <= hi:
+            if not lo - ANGLE_TOL_RAD <= a <= hi + ANGLE_TOL_RAD:
                 raise MJCFError(f"plant.{nm}={getattr(plant_params, nm)} lies outside the joint range "
-                                f"{math.degrees(lo):.1f}..{math.degrees(hi):.1f} deg of {str(p)!r}")
+                                f"{math.degrees(lo):.1f}..{math.degrees(hi):.1f} deg of the {where}")
         model.eq_data[model.equality("hold").id, 0] = math.radians(plant_params.hold_angle_deg)
         if plant_params.vertical_plane:
             # the forearm hangs along +y at full extension, so "down" is +y

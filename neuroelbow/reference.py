@@ -42,6 +42,14 @@ def std_normal(key, counter):
     return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
 
 
+IDX_PHASE = np.uint64(1 << 62)  # first-discharge phases: draw indices [2**62, 2**63)
+
+
+def phase_uniform(key, counter):
+    with np.errstate(over="ignore"):
+        return uniform01(key, IDX_PHASE + np.asarray(counter, np.uint64))
+
+
 def force_length(lce, p: ModelParams):
     m = p.muscle
     return np.maximum(1.0 - ((lce / m.lce_opt_m - 1.0) / m.width) ** 2, 1e-5)
@@ -89,7 +97,7 @@ class Twin:
                                       pool.max_rate_pps), 1.0)
         new = rec & np.isinf(tn)
         if new.any():
-            tn[new] = t + uniform01(self.keys[new], c[new]) / fr[new]
+            tn[new] = t + phase_uniform(self.keys[new], c[new]) / fr[new]
             c[new] += np.uint64(1)
             n[new] = 0.0
         spiked = np.zeros(tn.shape, dtype=np.uint8)

@@ -11,14 +11,21 @@ from neuroelbow.plant import Plant
 
 
 @pytest.fixture(scope="session")
-def params():
-    return ModelParams()
+def model():
+    import neuroelbow as ne
+
+    return ne.Model()
 
 
 @pytest.fixture(scope="session")
-def plant(params):
-    return Plant.load(params.plant)
+def params(model):
+    return model.params
 
 
-def keys_for(n, seed=0, stream=0, cond=0, n_units=60):
-    return engine.trial_keys(seed, stream, cond, np.arange(n), 2, n_units)
+@pytest.fixture(scope="session")
+def plant(model):
+    return model.plant
+
+
+def keys_for(n, seed=0, stream=0, n_units=60):
+    return engine.trial_keys(seed, stream, np.arange(n), 2, n_units)

@@ -112,4 +112,4 @@ def test_rrd_flags_write_verified_recordings(tmp_path):
         assert v.returncode == 0, v.stdout + v.stderr
     assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
     p = run_cli("flex", "--trial", "5", "--trials", "2", "--rrd", "x.rrd", cwd=tmp_path)
-    assert p.returncode == 2 and "--trial '5' must be < 2" in p.stderr
+    assert p.returncode == 2 and "--trial 5 must be < 2" in p.stderr

@@ -7,7 +7,7 @@ from neuroelbow import engine
 
 
 def _run(params, plant, seed, trials, e=15.0, nsteps=800):
-    keys = engine.trial_keys(seed, 0, 0, trials, 2, 60)
+    keys = engine.trial_keys(seed, 0, trials, 2, 60)
     return engine.run(params, plant, keys, nsteps, excitation=np.array([[e, 0.0]])).hist
 
 

@@ -3,17 +3,17 @@
 import numpy as np
 import pytest
 
-from neuroelbow.isometric import MORITZ_2005_CV, IsometricProtocol, run_isometric
+import neuroelbow as ne
+from neuroelbow.isometric import MORITZ_2005_CV
 
 E_GRID = [4.0, 8.0, 13.0, 21.5, 37.0, 60.0, 80.0, 100.0]
 
 
 @pytest.fixture(scope="module")
-def curve(params, plant):
+def curve(model):
     """The paper's protocol (20 trials x 3 s, last 2 s) over a grid of excitations
     that spans 2 to 100 %MVC."""
-    out, _ = run_isometric(params, plant, excitations=E_GRID, protocol=IsometricProtocol(), seed=11)
-    return out
+    return ne.isometric(model, excitation=E_GRID, trials=20, duration_s=3.0, discard_s=1.0, seed=11).run
 
 
 def _col(curve, key):
@@ -50,7 +50,7 @@ def test_cv_highest_at_lowest_level_and_falls_to_20pct(curve):
     assert np.all(np.diff(cv[sel]) < 0)
 
 
-def test_cv_at_2_to_5_pct_in_physiological_band(params, plant):
+def test_cv_at_2_to_5_pct_in_physiological_band(model):
     """The band: a factor of two either side of Moritz et al. 2005 (MODEL.md s.4:
     CV 4.9 % at 2 %MVC, 2.6 % at 5 %MVC).  Why a factor of two: those values are
     read off a figure of another muscle (first dorsal interosseous, not an elbow
@@ -58,7 +58,8 @@ def test_cv_at_2_to_5_pct_in_physiological_band(params, plant):
     (Moritz 2005; Taylor et al. 2003) spans roughly half to twice its mean.  The
     model's own uncertainty here is small by comparison: the SD across 20 trials of
     the per-trial CV is ~0.5 %, so its mean is known to ~0.12 %."""
-    out, _ = run_isometric(params, plant, target_mvc_pct=[2, 5], protocol=IsometricProtocol(), seed=0)
+    out = ne.isometric(model, target_mvc=[2, 5], seed=0).run
+    assert out["calibration"]["converged"] and out["calibration"]["max_error_pct"] <= 1.0
     for lv in out["levels"]:
         ref = MORITZ_2005_CV[int(lv["target_mvc_pct"])]
         assert lv["mean_force_mvc_pct"] == pytest.approx(lv["target_mvc_pct"], rel=0.01)

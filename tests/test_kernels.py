@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import numba
 import numpy as np
 import pytest
 
@@ -16,7 +17,7 @@ def test_kernels_match_numpy_twin(params):
     drives units through concentric and eccentric contraction, and an excitation
     ramp that recruits and de-recruits units."""
     T, nsteps, dt = 3, 1500, 1e-3
-    keys = engine.trial_keys(7, 0, 0, np.arange(T), 2, 60)
+    keys = engine.trial_keys(7, 0, np.arange(T), 2, 60)
     e_of = lambda k: np.array([[10.0 + 30 * np.sin(k / 300.0) ** 2, 3.0],
                                [2.0, 40.0], [60.0 * (k < 700), 5.0]])
     lm_of = lambda k: 0.312 + np.array([[0.004, -0.004]]) * np.sin(2 * np.pi * k / 400.0)
@@ -77,14 +78,45 @@ def test_force_velocity_finite_and_c1_through_linear_condition(params, q):
     assert np.isfinite(big).all()
 
 
-def test_force_velocity_monotonic(params):
-    for q in (0.005, 0.05, 0.3, 1.0):
-        for lce in (0.10, 0.136, 0.17):
-            mp = K.pack_params(params)
-            fiso = K.force_length(lce, mp)
-            f = np.linspace(0, 3 * fiso, 3001)
-            v = _v(f, q, fiso, lce, params)
-            assert np.all(np.diff(v) > 0), (q, lce)
+@numba.njit(cache=True)
+def _v_compiled(f, q, fiso, lce, mp):
+    """kernels.ce_velocity as the compiled loops use it: inlined into a numba caller."""
+    out = np.empty(f.size)
+    for k in range(f.size):
+        out[k] = K.ce_velocity(f[k], q, fiso, lce, mp)
+    return out
+
+
+@pytest.mark.parametrize("q", [1e-6, 0.005, 0.05, 0.3, 1.0])
+@pytest.mark.parametrize("lce", [0.10, 0.136, 0.17])
+def test_force_velocity_strictly_monotonic(params, q, lce):
+    """v(f) is STRICTLY increasing in the normalised force f wherever q > 0: on both
+    sides of f_iso, across the hyperbola and along its linear continuation beyond
+    f_lin (lce below, at and above lce_opt, where v_shape switches).  The grid (spacing
+    1e-3 f_iso) also holds points 1e-6 f_iso either side of f_iso and of f_lin, where
+    the branches meet, so a flat or backwards step at a junction shows.  Analytically
+    dv/df > 0 on every piece (vscale > 0 for q > 0); numerically the smallest step,
+    at q = 1e-6 (vscale 1.7e-5 /s), is ~1e-12 m/s, i.e. ~1e4 times the ~1e-16 m/s
+    round-off of v there, so strict inequality is not fragile.
+
+    The compiled kernel (inlined, as simulate uses it), the kernel called from
+    Python, and the NumPy twin evaluate the same expressions in the same order in
+    IEEE double without FMA contraction (numba does not contract without fastmath),
+    so they agree to round-off: we allow 4 ulp of the largest |v| on the grid, the
+    size of the terms whose difference v is (measured: identical)."""
+    m = params.muscle
+    mp = K.pack_params(params)
+    fiso = K.force_length(lce, mp)
+    flin = fiso * (1 + m.f_lin_frac * (m.f_ecc - 1))
+    near = np.array([1 - 1e-6, 1.0, 1 + 1e-6])
+    f = np.unique(np.concatenate([np.linspace(0, 3 * fiso, 3001), fiso * near, flin * near]))
+    assert f[0] == 0 and f[-1] > flin  # concentric, eccentric hyperbola and linear part all sampled
+    v = _v_compiled(f, q, fiso, lce, mp)
+    assert np.all(np.diff(v) > 0), (q, lce, f[np.argmin(np.diff(v))])
+    assert v[f < fiso].max() < 0 < v[f > fiso].min()  # shortening below f_iso, lengthening above
+    tol = 4 * np.finfo(float).eps * np.abs(v).max()
+    np.testing.assert_allclose(_v(f, q, fiso, lce, params), v, rtol=0, atol=tol)
+    np.testing.assert_allclose(R.ce_velocity(f, q, fiso, lce, params), v, rtol=0, atol=tol)
 
 
 def test_twin_force_velocity_matches_kernel(params):
@@ -101,7 +133,7 @@ def test_static_equilibrium_without_noise(params):
     from equilibrium (at rest, E = 0): the unit settles at F = q Fmax F_isom and its
     CE velocity goes to 0."""
     p = dataclasses.replace(params, pool=dataclasses.replace(params.pool, isi_cv=0.0))
-    keys = engine.trial_keys(0, 0, 0, [0], 2, 60)
+    keys = engine.trial_keys(0, 0, [0], 2, 60)
     lm = np.full((1, 2), 0.312)
     st, (rte, fmax, kse), mp = engine.build_state(p, keys, np.zeros((1, 2)), lm)
     e = np.array([[30.0, 0.0]])
@@ -125,7 +157,7 @@ def test_static_equilibrium_without_noise(params):
 
 def test_initial_state_is_at_equilibrium(params):
     """build_state places each unit where dlce/dt = 0 for its mean stimulation."""
-    keys = engine.trial_keys(0, 0, 0, [0, 1], 2, 60)
+    keys = engine.trial_keys(0, 0, [0, 1], 2, 60)
     lm = np.full((2, 2), 0.312)
     st, (rte, fmax, kse), mp = engine.build_state(params, keys, np.array([[20.0, 0], [60, 5]]), lm)
     for i in range(2):

@@ -39,7 +39,7 @@ def test_rate_is_mfr_at_recruitment_and_capped(params):
 
 def _isi_sequence(params, e, unit, seconds, seed=3):
     """Exact inter-spike intervals (s) of one unit at constant excitation, from the kernel."""
-    keys = engine.trial_keys(seed, 0, 0, [0], 2, 60)
+    keys = engine.trial_keys(seed, 0, [0], 2, 60)
     ee = np.array([[e, 0.0]])
     lm = np.full((1, 2), 0.312)
     st, (rte, fmax, kse), mp = engine.build_state(params, keys, ee, lm)

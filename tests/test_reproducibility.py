@@ -84,7 +84,7 @@ def test_json_written_atomically_and_never_with_nan(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise KeyboardInterrupt  # an interruption in the middle of writing
 
-    monkeypatch.setattr(json, "dump", boom)
+    monkeypatch.setattr(os, "fsync", boom)
     with pytest.raises(KeyboardInterrupt):
         write_json_atomic(target, {"new": 1.0})
     assert json.loads(target.read_text()) == {"old": True}

@@ -15,8 +15,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from neuroelbow.isometric import IsometricProtocol, run_isometric
-from neuroelbow.movement import Controller, Field, FlexionPlan, inverse_table, run_flexion
+import neuroelbow as ne
+from neuroelbow.movement import FlexionPlan, inverse_table
 
 from rerun.chunk import RrdReader
 
@@ -88,19 +88,16 @@ PLAN = {"/kinematics/angle_deg/planned", "/kinematics/speed_deg_s/planned", "/wo
 # --- runs (short) -----------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def iso_run(params, plant):
-    out, res = run_isometric(params, plant, excitations=[5, 20],
-                             protocol=IsometricProtocol(trials=2, duration_s=1, discard_s=0.5), seed=0,
-                             detail_trial=0)
-    return out, res
+def iso_run(model):
+    iso = ne.isometric(model, excitation=[5, 20], trials=2, duration_s=1, discard_s=0.5, seed=0, detail_trial=0)
+    return iso.run, iso.raw
 
 
 @pytest.fixture(scope="module")
-def flex_run(params, plant):
-    plan = FlexionPlan(speed_deg_s=10, amplitude_deg=20)
-    r, per, res = run_flexion(params, plant, plan, Controller(), Field("constant", 1.0), trials=2, seed=0,
-                              detail_trial=0)
-    return plan, {"scenario": "flex", "results": r, "per_trial": per}, res
+def flex_run(model):
+    fx = ne.flexion(model, speed_deg_s=10, amplitude_deg=20, field=ne.Field("constant", 1.0), trials=2, seed=0,
+                    detail_trial=0)
+    return fx.plan, fx.run, fx.raw
 
 
 @pytest.fixture(scope="module")
@@ -374,16 +371,15 @@ def test_open_recording_runs_the_shipped_viewer(iso_rrd, monkeypatch):
 
 # --- cost -----------------------------------------------------------------------------------------
 
-def test_logging_cost_vs_simulation_20s_flexion(params, plant, tmp_path, capsys):
+def test_logging_cost_vs_simulation_20s_flexion(model, params, plant, tmp_path, capsys):
     """Measured and printed, not asserted: logging a 20 s flexion at full detail vs
     simulating it (one trial, this machine)."""
-    plan = FlexionPlan(start_deg=30, amplitude_deg=90, speed_deg_s=90 / 17.5)  # 20.0 s
-    run_flexion(params, plant, FlexionPlan(speed_deg_s=10, amplitude_deg=20), Controller(),
-                Field("constant", 1.0), trials=1, seed=0, detail_trial=0)  # warm (JIT, caches)
+    kw = dict(field=ne.Field("constant", 1.0), trials=1, seed=0, detail_trial=0)
+    ne.flexion(model, speed_deg_s=10, amplitude_deg=20, **kw)  # warm (JIT, caches)
     t0 = time.perf_counter()
-    r, per, res = run_flexion(params, plant, plan, Controller(), Field("constant", 1.0), trials=1, seed=0,
-                              detail_trial=0)
+    fx = ne.flexion(model, start_deg=30, amplitude_deg=90, speed_deg_s=90 / 17.5, **kw)  # 20.0 s
     sim = time.perf_counter() - t0
+    plan, r, res = fx.plan, fx.results, fx.raw
     path = tmp_path / "flex20.rrd"
     t0 = time.perf_counter()
     record.write_recording(path, scenario="flex", res=res, trial=0, plant=plant,

@@ -2,29 +2,27 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
-from pathlib import Path
-
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from neuroelbow.io import atomic_output  # noqa: E402
 from neuroelbow.isometric import MORITZ_2005_CV  # noqa: E402
 
 
-def _save_atomic(fig, path):
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", suffix=".png")
-    os.close(fd)
+def _save_atomic(fig, path, name="--plot"):
+    """Save as PNG through neuroelbow.io.atomic_output (the one atomic writer)."""
     try:
-        fig.savefig(tmp, dpi=130, format="png")
-        os.replace(tmp, path)
+        with atomic_output(path, name) as tmp:
+            fig.savefig(tmp, dpi=130, format="png")
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
         plt.close(fig)
+
+
+def _err(values):
+    """Error bars from SDs that may be undefined (None: a single trial) -> 0."""
+    return [0.0 if v is None else v for v in values]
 
 
 def plot_fig3(result: dict, path) -> None:
@@ -33,14 +31,14 @@ def plot_fig3(result: dict, path) -> None:
     mvc = result["mvc_force_n"]
     lv = result["levels"]
     mean_pct = [x["mean_force_mvc_pct"] for x in lv]
-    xerr = [100 * x["mean_force_n"]["sd"] / mvc for x in lv]
+    xerr = [100 * x["mean_force_n"]["sd"] / mvc if x["mean_force_n"]["sd"] is not None else 0.0 for x in lv]
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4.2))
-    a.errorbar(mean_pct, [x["sd_force_n"]["mean"] for x in lv], yerr=[x["sd_force_n"]["sd"] for x in lv],
+    a.errorbar(mean_pct, [x["sd_force_n"]["mean"] for x in lv], yerr=_err([x["sd_force_n"]["sd"] for x in lv]),
                xerr=xerr, fmt="o-", capsize=3, label="model")
     a.set_xlabel("mean force (% MVC)")
     a.set_ylabel("SD of force (N)")
     a.set_title("(a) SD of force")
-    b.errorbar(mean_pct, [x["cv_force_pct"]["mean"] for x in lv], yerr=[x["cv_force_pct"]["sd"] for x in lv],
+    b.errorbar(mean_pct, [x["cv_force_pct"]["mean"] for x in lv], yerr=_err([x["cv_force_pct"]["sd"] for x in lv]),
                xerr=xerr, fmt="o-", capsize=3, label="model")
     b.plot(list(MORITZ_2005_CV), list(MORITZ_2005_CV.values()), "s--", color="0.3",
            label="Moritz et al. 2005 (FDI)")
@@ -64,7 +62,7 @@ def plot_sweep(result: dict, path) -> None:
     for s in result["speeds_deg_s"]:
         cs = [c for c in result["conditions"] if c["speed_deg_s"] == s]
         ax.errorbar([c["resistance_nm"] for c in cs], [c["results"]["cv_speed_pct"]["mean"] for c in cs],
-                    yerr=[c["results"]["cv_speed_pct"]["sd"] for c in cs], fmt="o-", capsize=3,
+                    yerr=_err([c["results"]["cv_speed_pct"]["sd"] for c in cs]), fmt="o-", capsize=3,
                     label=f"{s:g} deg/s")
     unit = "N m" if result["field"] == "constant" else "N m s/rad"
     ax.set_xlabel(f"resistance ({result['field']} field, {unit})")

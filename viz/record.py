@@ -37,6 +37,7 @@ muscle forces and the flexor's motor-unit raster (when present).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -52,6 +53,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from neuroelbow import kernels as K
+from neuroelbow.io import OutputError, atomic_output
 from neuroelbow.measures import lowpass_speed
 
 __all__ = ["write_recording", "open_recording", "rerun_executable", "body_poses", "site_position",
@@ -549,122 +551,139 @@ def write_recording(path, *, scenario: str, res, trial: int, plant, mvc_force_n:
             raise ValueError(f"the plan has {th_p.size} samples, the run {nsteps}")
         planned = (th_p[:nsteps], om_p[:nsteps])
 
-    out = tmp = None
-    if path is not None:
-        out = Path(path)
-        parent = out.parent if str(out.parent) else Path(".")
-        if not parent.is_dir():
-            raise FileNotFoundError(f"cannot write {str(out)!r}: directory {str(parent)!r} does not exist")
-        # the file sink creates it (mode 0666 less the umask, like any new file)
-        tmp = parent / f".{out.name}.{uuid.uuid4().hex[:12]}.tmp"
-
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4(), send_properties=True)
-    try:
-        sinks = []
-        if tmp is not None:
-            sinks.append(rr.FileSink(tmp))
-        if spawn:
-            sinks.append(rr.GrpcSink(_spawn_viewer(rec)))
-        rec.set_sinks(*sinks)
-
-        held = bool(np.any(ch("holding_torque_nm") != 0.0))
-        look = _camera(model, ch("angle_rad"))
-        rec.send_blueprint(_blueprint(has_raster=units, held=held,
-                                      n_units=n_units, look=look), make_active=True, make_default=True)
-        run_props = {"scenario": str(scenario), "trial": trial, "trials_in_run": T, "detail": detail,
-                     "unit_detail_logged": bool(units), "dt_s": dt, "duration_s": nsteps * dt,
-                     "mvc_force_n": float(mvc_force_n), "view_rate_hz": VIEW_RATE_HZ,
-                     "mjcf": str(getattr(plant, "path", ""))}
-        rec.send_recording_name(f"neuroelbow {scenario} trial {trial}")
-        rec.send_property("run", rr.AnyValues(**{k: v for k, v in run_props.items()}))
-        flat = _flatten(info)
-        if flat:
-            rec.send_property("info", rr.AnyValues(**flat))
-        rec.log("scenario/info", rr.TextDocument(_info_markdown(scenario, trial, run_props, info),
-                                                 media_type=rr.MediaType.MARKDOWN), static=True, strict=True)
-
-        t_all = _times(np.arange(nsteps), dt)
-        angle = ch("angle_rad")
-        vel = ch("velocity_rad_s")
-        fs = 1.0 / dt
-        _scalars(rec, "kinematics/angle_deg/measured", t_all, np.degrees(angle), name="angle (deg)",
-                 color=_C["measured"])
-        _scalars(rec, "kinematics/speed_deg_s/raw", t_all, np.degrees(vel), name="speed, raw (deg/s)",
-                 color=_C["measured"], width=1.0)
+    out = None
+    with contextlib.ExitStack() as stack:
+        tmp = None
+        if path is not None:
+            out = Path(path)
+            parent = out.parent if str(out.parent) else Path(".")
+            if not parent.is_dir():
+                raise FileNotFoundError(f"cannot write {str(out)!r}: directory {str(parent)!r} does not exist")
+            # the one atomic writer: a temporary file beside the target, renamed on
+            # success (mode 0666 less the umask, or the old file's), removed on any
+            # failure or interrupt; the file sink creates it
+            tmp = stack.enter_context(atomic_output(out, "--rrd"))
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4(), send_properties=True)
         try:
-            filt = lowpass_speed(np.degrees(vel), fs)
-        except ValueError:  # a run too short for the zero-phase filter's padding
-            filt = None
-        if filt is not None:
-            _scalars(rec, "kinematics/speed_deg_s/filtered", t_all, filt, name="speed, 20 Hz low-pass (deg/s)",
-                     color=_C["filtered"], width=2.0)
-        if planned is not None:
-            _scalars(rec, "kinematics/angle_deg/planned", t_all, np.degrees(planned[0]), name="planned angle (deg)",
-                     color=_C["planned"])
-            _scalars(rec, "kinematics/speed_deg_s/planned", t_all, np.degrees(planned[1]),
-                     name="planned speed (deg/s)", color=_C["planned"], width=2.0)
-        _scalars(rec, "kinematics/torque_nm/joint", t_all, ch("joint_torque_nm"), name="joint torque (N m)",
-                 color=_C["joint"])
-        _scalars(rec, "kinematics/torque_nm/resistive", t_all, ch("resistive_torque_nm"),
-                 name="resistive torque (N m)", color=_C["resistive"])
-        if held:
-            _scalars(rec, "kinematics/torque_nm/holding", t_all, ch("holding_torque_nm"),
-                     name="holding torque (N m)", color=_C["holding"])
+            sinks = []
+            if tmp is not None:
+                sinks.append(rr.FileSink(tmp))
+            if spawn:
+                sinks.append(rr.GrpcSink(_spawn_viewer(rec)))
+            rec.set_sinks(*sinks)
 
-        forces = np.stack([ch("flexor_force_n"), ch("extensor_force_n")])
-        excit = np.stack([ch("flexor_excitation"), ch("extensor_excitation")])
-        for m, name in enumerate(MUSCLES):
-            base = f"muscles/{name}"
-            _scalars(rec, f"{base}/force_n", t_all, forces[m], name=f"{name} force (N)", color=_C[name])
-            _scalars(rec, f"{base}/excitation", t_all, excit[m], name=f"{name} excitation (E)", color=_C[name])
-            _scalars(rec, f"{base}/mvc_pct", t_all, 100.0 * forces[m] / mvc_force_n, name=f"{name} force (%MVC)",
-                     color=_C[name], width=1.0)
+            held = bool(np.any(ch("holding_torque_nm") != 0.0))
+            look = _camera(model, ch("angle_rad"))
+            rec.send_blueprint(_blueprint(has_raster=units, held=held,
+                                          n_units=n_units, look=look), make_active=True, make_default=True)
+            run_props = {"scenario": str(scenario), "trial": trial, "trials_in_run": T, "detail": detail,
+                         "unit_detail_logged": bool(units), "dt_s": dt, "duration_s": nsteps * dt,
+                         "mvc_force_n": float(mvc_force_n), "view_rate_hz": VIEW_RATE_HZ,
+                         "mjcf": str(getattr(plant, "path", ""))}
+            rec.send_recording_name(f"neuroelbow {scenario} trial {trial}")
+            rec.send_property("run", rr.AnyValues(**{k: v for k, v in run_props.items()}))
+            flat = _flatten(info)
+            if flat:
+                rec.send_property("info", rr.AnyValues(**flat))
+            rec.log("scenario/info", rr.TextDocument(_info_markdown(scenario, trial, run_props, info),
+                                                     media_type=rr.MediaType.MARKDOWN), static=True, strict=True)
 
-        if units:
-            names = [f"u{u:02d}" for u in range(n_units)]
-            ku = np.arange(0, nsteps, UNIT_DECIMATION)
-            t_units = _times(ku, dt)
-            part = np.full(ku.size, n_units)
-            for m, name in enumerate(MUSCLES):
-                base = f"muscles/{name}/units"
-                for comp, arr, label in (("active_state", det["active_state"], "q"),
-                                         ("force_n", det["unit_force_n"], "tendon force (N)")):
-                    p = f"{base}/{comp}"
-                    rec.log(p, rr.SeriesLines(names=[f"{n} {label}" for n in names], widths=[1.0]),
-                            static=True, strict=True)
-                    rec.send_columns(p, indexes=[t_units], columns=rr.Scalars.columns(
-                        scalars=np.ascontiguousarray(arr[ku, m, :], dtype=float).ravel()).partition(part),
-                        strict=True)
-                spikes = np.asarray(det["spikes"][:, m, :])
-                # one style object for all of a muscle's units (built once: converting it
-                # per unit cost a third of the logging time); the series take the entity
-                # name uNN
-                style = rr.SeriesPoints(colors=[_C[name]], markers=[rr.components.MarkerShape.Circle],
-                                        marker_sizes=[1.5])
-                for u in range(n_units):
-                    k = np.flatnonzero(spikes[:, u])
-                    if k.size == 0:
-                        continue
-                    p = f"{base}/spikes/{names[u]}"
-                    rec.log(p, style, static=True, strict=True)
-                    rec.send_columns(p, indexes=[_times(k, dt)],
-                                     columns=rr.Scalars.columns(scalars=np.full(k.size, float(u))), strict=True)
-
-        _log_world(rec, model, angle, forces, _view_frames(nsteps, dt), dt, plant.moment_arms_m,
-                   planned[0] if planned is not None else None)
-        rec.flush()
-        rec.disconnect()  # closes the sinks: the file's footer is written
-        if tmp is not None:
-            os.replace(tmp, out)
-            tmp = None
-    finally:
-        if tmp is not None:  # failed: close the file sink, then drop the partial file
+            t_all = _times(np.arange(nsteps), dt)
+            angle = ch("angle_rad")
+            vel = ch("velocity_rad_s")
+            fs = 1.0 / dt
+            _scalars(rec, "kinematics/angle_deg/measured", t_all, np.degrees(angle), name="angle (deg)",
+                     color=_C["measured"])
+            _scalars(rec, "kinematics/speed_deg_s/raw", t_all, np.degrees(vel), name="speed, raw (deg/s)",
+                     color=_C["measured"], width=1.0)
             try:
-                rec.disconnect()
-            finally:
-                if os.path.exists(tmp):
-                    os.unlink(tmp)
+                filt = lowpass_speed(np.degrees(vel), fs)
+            except ValueError:  # a run too short for the zero-phase filter's padding
+                filt = None
+            if filt is not None:
+                _scalars(rec, "kinematics/speed_deg_s/filtered", t_all, filt, name="speed, 20 Hz low-pass (deg/s)",
+                         color=_C["filtered"], width=2.0)
+            if planned is not None:
+                _scalars(rec, "kinematics/angle_deg/planned", t_all, np.degrees(planned[0]), name="planned angle (deg)",
+                         color=_C["planned"])
+                _scalars(rec, "kinematics/speed_deg_s/planned", t_all, np.degrees(planned[1]),
+                         name="planned speed (deg/s)", color=_C["planned"], width=2.0)
+            _scalars(rec, "kinematics/torque_nm/joint", t_all, ch("joint_torque_nm"), name="joint torque (N m)",
+                     color=_C["joint"])
+            _scalars(rec, "kinematics/torque_nm/resistive", t_all, ch("resistive_torque_nm"),
+                     name="resistive torque (N m)", color=_C["resistive"])
+            if held:
+                _scalars(rec, "kinematics/torque_nm/holding", t_all, ch("holding_torque_nm"),
+                         name="holding torque (N m)", color=_C["holding"])
+
+            forces = np.stack([ch("flexor_force_n"), ch("extensor_force_n")])
+            excit = np.stack([ch("flexor_excitation"), ch("extensor_excitation")])
+            for m, name in enumerate(MUSCLES):
+                base = f"muscles/{name}"
+                _scalars(rec, f"{base}/force_n", t_all, forces[m], name=f"{name} force (N)", color=_C[name])
+                _scalars(rec, f"{base}/excitation", t_all, excit[m], name=f"{name} excitation (E)", color=_C[name])
+                _scalars(rec, f"{base}/mvc_pct", t_all, 100.0 * forces[m] / mvc_force_n, name=f"{name} force (%MVC)",
+                         color=_C[name], width=1.0)
+
+            if units:
+                names = [f"u{u:02d}" for u in range(n_units)]
+                ku = np.arange(0, nsteps, UNIT_DECIMATION)
+                t_units = _times(ku, dt)
+                part = np.full(ku.size, n_units)
+                for m, name in enumerate(MUSCLES):
+                    base = f"muscles/{name}/units"
+                    for comp, arr, label in (("active_state", det["active_state"], "q"),
+                                             ("force_n", det["unit_force_n"], "tendon force (N)")):
+                        p = f"{base}/{comp}"
+                        rec.log(p, rr.SeriesLines(names=[f"{n} {label}" for n in names], widths=[1.0]),
+                                static=True, strict=True)
+                        rec.send_columns(p, indexes=[t_units], columns=rr.Scalars.columns(
+                            scalars=np.ascontiguousarray(arr[ku, m, :], dtype=float).ravel()).partition(part),
+                            strict=True)
+                    spikes = np.asarray(det["spikes"][:, m, :])
+                    # one style object for all of a muscle's units (built once: converting it
+                    # per unit cost a third of the logging time); the series take the entity
+                    # name uNN
+                    style = rr.SeriesPoints(colors=[_C[name]], markers=[rr.components.MarkerShape.Circle],
+                                            marker_sizes=[1.5])
+                    for u in range(n_units):
+                        k = np.flatnonzero(spikes[:, u])
+                        if k.size == 0:
+                            continue
+                        p = f"{base}/spikes/{names[u]}"
+                        rec.log(p, style, static=True, strict=True)
+                        rec.send_columns(p, indexes=[_times(k, dt)],
+                                         columns=rr.Scalars.columns(scalars=np.full(k.size, float(u))), strict=True)
+
+            _log_world(rec, model, angle, forces, _view_frames(nsteps, dt), dt, plant.moment_arms_m,
+                       planned[0] if planned is not None else None)
+            rec.flush()
+        finally:
+            rec.disconnect()  # closes the sinks: the file's footer is written (also on failure)
+        if tmp is not None:
+            _verify_written(tmp, out)
     return out
+
+
+def _verify_written(tmp: Path, out: Path) -> None:
+    """rerun's file sink writes in the background and reports a failed write (a full
+    disk, a file-size limit) only as a log line: read the file back before it is
+    renamed into place, so a broken recording becomes an error naming the path."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    try:
+        ok = tmp.is_file() and tmp.stat().st_size > 0
+        if ok:
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")  # a recording without its footer was cut short
+                ok = bool(RrdReader(tmp).recordings())
+    except Exception as e:  # the reader's own complaint (truncated file, bad header, ...)
+        raise OutputError(f"cannot write --rrd {str(out)!r}: the recording came out unreadable "
+                          f"({' '.join(str(e).split())[:200]}); is the disk full?") from None
+    if not ok:
+        raise OutputError(f"cannot write --rrd {str(out)!r}: the recording came out empty; is the disk full?")
 
 
 SPAWN_PORT = 9876  # rerun's default viewer port
@@ -717,39 +736,3 @@ def open_recording(path, *, web: bool = False, wait: bool = False) -> subprocess
     if wait:
         proc.wait()
     return proc
-
-
-def time_logging(repeat: int = 5) -> dict:
-    """Wall time (best of repeat) of simulating one closed-loop 20 s slow flexion with
-    per-unit detail, and of logging it at full and at summary detail to an .rrd."""
-    import tempfile
-    import time
-
-    from neuroelbow.movement import realtime_flexion_inputs, run_flexion
-    from neuroelbow.params import ModelParams
-    from neuroelbow.plant import Plant
-
-    params = ModelParams()
-    plant = Plant.load(params.plant)
-    plan, ctl, field = realtime_flexion_inputs()
-    best = lambda f: min(_timed(f) for _ in range(repeat))  # noqa: E731
-    run = lambda: run_flexion(params, plant, plan, ctl, field, trials=1, seed=0, detail_trial=0)  # noqa: E731
-    _, _, res = run()
-    t_sim = best(run)
-    with tempfile.TemporaryDirectory() as d:
-        out = {"simulate_s": t_sim, "sim_duration_s": res.hist.shape[2] * res.dt}
-        for detail in ("full", "summary"):
-            path = Path(d) / f"{detail}.rrd"
-            out[f"log_{detail}_s"] = best(lambda: write_recording(
-                path, scenario="flex", res=res, trial=0, plant=plant, mvc_force_n=1960.0, info={},
-                plan=plan, detail=detail))
-            out[f"rrd_{detail}_mb"] = path.stat().st_size / 1e6
-    return out
-
-
-def _timed(f) -> float:
-    import time
-
-    t = time.perf_counter()
-    f()
-    return time.perf_counter() - t

@@ -1,0 +1,65 @@
+"""Tables for the terminal: every number with its unit, mean +- SD across trials
+(SD shown as "n/a" where it is undefined: a single trial)."""
+
+from __future__ import annotations
+
+__all__ = ["print_result", "isometric_table", "flex_table"]
+
+
+def _sd(x, fmt: str) -> str:
+    return "n/a" if x is None else format(x, fmt)
+
+
+def _pm(d: dict, w: int, p: int, ws: int, ps: int) -> str:
+    return f"{d['mean']:{w}.{p}f} +- {_sd(d['sd'], f'{ws}.{ps}f'):>{ws}}"
+
+
+def isometric_table(run: dict) -> str:
+    lines = [f"MVC force: {run['mvc_force_n']:.1f} N   ({run['trials']} trials x {run['duration_s']:g} s, "
+             f"first {run['discard_s']:g} s discarded; mean +- SD across trials)",
+             f"{'level':>14} {'%MVC':>7} {'mean force (N)':>18} {'SD (N)':>16} {'CV (%)':>14} {'torque (N m)':>14}"]
+    for lv in run["levels"]:
+        tag = (f"{lv['target_mvc_pct']:g} %MVC" if lv["target_mvc_pct"] is not None
+               else f"E = {lv['excitation']:g}")
+        lines.append(f"{tag:>14} {lv['mean_force_mvc_pct']:7.2f} {_pm(lv['mean_force_n'], 10, 2, 5, 2)} "
+                     f"{_pm(lv['sd_force_n'], 8, 3, 5, 3)} {_pm(lv['cv_force_pct'], 6, 2, 4, 2)} "
+                     f"{lv['joint_torque_nm']['mean']:14.3f}")
+    lines.append("  E = excitation (units of the recruitment thresholds); excitation used at each level: "
+                 + ", ".join(f"{lv['excitation']:.3f}" for lv in run["levels"]))
+    cal = run.get("calibration")
+    if cal:
+        lines.append(f"  %MVC calibration converged in {cal['iterations']} run(s), max error "
+                     f"{cal['max_error_pct']:.3f} % of target (tolerance {cal['tolerance_pct']:g} %)")
+    return "\n".join(lines)
+
+
+FLEX_HEADER = (f"{'speed':>8} {'resist':>8} {'field':>9} {'CV speed (%)':>15} {'speed':>7} {'pk/s':>6} "
+               f"{'SPARC':>7} {'LDLJ':>7} {'err':>7} {'F_flex':>8} {'%MVC':>6}\n"
+               f"{'(deg/s)':>8} {'(N m)':>8} {'':>9} {'mean +- SD':>15} {'(deg/s)':>7} {'':>6} "
+               f"{'':>7} {'':>7} {'(deg)':>7} {'(N)':>8} {'':>6}")
+
+
+def _flex_row(speed, res_nm, field, r) -> str:
+    return (f"{speed:8.2f} {res_nm:8.2f} {field:>9} {_pm(r['cv_speed_pct'], 7, 2, 5, 2)} "
+            f"{r['mean_speed_deg_s']['mean']:7.2f} {r['speed_peaks_per_s']['mean']:6.2f} "
+            f"{r['sparc']['mean']:7.2f} {r['ldlj']['mean']:7.2f} {r['final_angle_error_deg']['mean']:7.2f} "
+            f"{r['mean_flexor_force_n']['mean']:8.1f} {r['mean_flexor_mvc_pct']['mean']:6.2f}")
+
+
+def flex_table(run: dict) -> str:
+    if run["scenario"] == "flex":
+        head = (f"slow flexion: {run['start_deg']:g} -> {run['start_deg'] + run['amplitude_deg']:g} deg at "
+                f"{run['speed_deg_s']:g} deg/s, {run['trials']} trials ({run['duration_s']:.1f} s each), "
+                f"feedback {'on' if run['feedback'] else 'off'}, co-contraction "
+                f"{run['cocontraction_pct_mvc']:g} %MVC; measures over the last 3 s at constant speed")
+        return "\n".join([head, FLEX_HEADER, _flex_row(run["speed_deg_s"], run["resistance_nm"], run["field"],
+                                                       run["results"])])
+    rows = [FLEX_HEADER] + [_flex_row(c["speed_deg_s"], c["resistance_nm"], run["field"], c["results"])
+                            for c in run["conditions"]]
+    if run.get("partial"):
+        rows.append(f"(partial: {len(run['conditions'])} finished condition(s))")
+    return "\n".join(rows)
+
+
+def print_result(run: dict) -> None:
+    print(isometric_table(run) if run["scenario"] == "isometric" else flex_table(run))
