@@ -1,19 +1,20 @@
 <!--
   neuroelbow forearm: one hinge (the elbow) driven by a flexor and an extensor.
 
-  Single source of truth for the body (MODEL.md section 5):
+  Single source of truth for the body (docs/model.md §5):
   * forearm + hand: mass 1.6 kg, centre of mass 0.17 m from the elbow, moment of
     inertia about the elbow 0.075 kg m^2 (Winter's anthropometric tables, 75 kg
     adult).  The inertia about the centre of mass is 0.075 - 1.6 * 0.17^2
     = 0.02876 kg m^2 (parallel-axis theorem).
-  * moment arm r = 0.04 m, stored as the actuator gear (decision, MODEL.md
-    section 5: elbow-flexor moment arms near 90 deg are 3-4.5 cm; 2000 N x 0.04 m
+  * moment arm r = 0.04 m, stored as the actuator gear (decision, docs/model.md
+    §5.2: elbow-flexor moment arms near 90 deg are 3-4.5 cm; 2000 N x 0.04 m
     gives ~80 N m peak flexion torque).  Actuator controls are muscle forces in N.
   * angle convention: qpos = elbow flexion angle in rad, 0 = full extension,
     range 0..145 deg (a human elbow's active range of motion).
   * movement in the horizontal plane by default: the hinge axis is z, parallel
     to gravity, so gravity does not load the joint (an elbow manipulandum).
-    The vertical plane is obtained by pointing gravity along -y at run time.
+    The vertical plane is obtained by pointing gravity along +y at run time
+    (the forearm hangs along +y at full extension).
   * isometric work: the equality constraint `hold` pins the joint at the hold
     angle (eq_data[0] offsets from qpos0 = 0); it is switched on and off with
     eq_active, so one model serves isometric and moving conditions.

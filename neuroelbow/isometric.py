@@ -1,4 +1,4 @@
-"""The paper's isometric experiment (Fig. 3; MODEL.md section 4).
+"""The paper's isometric experiment (Fig. 3; docs/model.md §4).
 
 The joint is held by MuJoCo's `hold` constraint at l_mtc = 0.312 m, the antagonist
 at rest.  For each level, N independent trials of T seconds at constant E; the
@@ -30,7 +30,7 @@ class CalibrationError(ParameterError):
 MVC_EXCITATION = 100.0
 
 # Moritz et al. 2005 (first dorsal interosseous), CV of force (%) vs %MVC, read from
-# their figure (MODEL.md section 4).
+# their figure (docs/model.md §4).
 MORITZ_2005_CV = {2: 4.9, 5: 2.6, 15: 1.4, 30: 1.5, 50: 1.75, 70: 1.4, 85: 1.2, 95: 1.1}
 
 
@@ -102,6 +102,21 @@ def _run_batch(params, plant, excitations, stream, protocol, seed, progress=None
     return per_level, res
 
 
+# how far the simulated MVC may lie from the noise-free static one: with the paper's
+# parameters they differ by 0.3 % (the discharge noise on a saturating q); a
+# contraction dynamics that does not settle near its own static equilibrium is broken
+MVC_STATIC_RTOL = 0.10
+
+
+def _check_mvc(params: ModelParams, mvc_n: float) -> None:
+    static = float(static_force(MVC_EXCITATION, params.muscle.l_mtc_ref_m, params))
+    if not (math.isfinite(mvc_n) and abs(mvc_n - static) <= MVC_STATIC_RTOL * static):
+        raise engine.SimulationError(
+            f"the simulated MVC force {mvc_n:.4g} N is not the muscle's static MVC {static:.4g} N (E = 100, "
+            f"noise-free equilibrium): with these parameters the contraction dynamics do not settle (a "
+            f"near-singular force-velocity relation: check muscle.a_rel, b_rel_per_s, f_ecc, sigma)")
+
+
 def measure_mvc(params: ModelParams, plant: Plant, protocol: IsometricProtocol, seed: int) -> float:
     """MVC force (N): mean flexor force at full excitation E = 100, over the protocol's trials."""
     lv, _ = _run_batch(params, plant, np.array([MVC_EXCITATION]), engine.STREAM_MVC, protocol, seed)
@@ -121,7 +136,7 @@ def resting_force_pct(params: ModelParams, mvc_n: float) -> float:
     return 100.0 * resting_force_n(params) / mvc_n
 
 
-def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=1e-2, max_iter=12):
+def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=1e-2, max_iter=40):
     """Excitations whose mean flexor force is targets_pct % of mvc_n, to rtol.
 
     Mean force rises monotonically with E, so f(E) = target is solved, on the
@@ -129,8 +144,9 @@ def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=
     f(E) is a deterministic monotone function and its root is well defined).  Each
     level keeps a bracket; the next E is the secant (Illinois) point when both ends
     are known, else a Newton step using the slope of the static (noise-free) force
-    curve, which also gives the first guess.  Levels stop once within rtol of their
-    target; only unfinished levels are re-run.  A level whose bracket narrows below
+    curve, which also gives the first guess; where a step fails to halve the error
+    (a step in the curve, where secants crawl), the next point bisects the bracket.  Levels stop once within rtol of their target; only
+    unfinished levels are re-run (3-4 runs with the paper's 60 units).  A level whose bracket narrows below
     1e-4 without meeting rtol sits in a step of the curve (a motor unit's
     recruitment: few units), and one still unmet after max_iter runs did not
     converge; both raise CalibrationError rather than keep the last guess.
@@ -159,10 +175,13 @@ def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=
     slope = np.gradient(fstat, egrid)
     e = np.interp(targets, fstat, egrid)
     lo, hi = np.zeros(L), np.full(L, 100.0)
-    flo, fhi = np.full(L, np.nan), np.full(L, np.nan)
+    flo, fhi = np.full(L, np.nan), np.full(L, np.nan)  # Illinois-scaled residuals at lo, hi
+    tlo, thi = np.full(L, np.nan), np.full(L, np.nan)  # true residuals (N) at lo, hi
     side = np.zeros(L)
     accepted = [None] * L
     err = np.full(L, np.inf)
+    best = np.full(L, np.inf)  # smallest |error| seen per level
+    prev = np.full(L, np.inf)  # |error| of the run before the last, per level
     active = np.arange(L)
     iterations = 0
     for it in range(max_iter):
@@ -171,15 +190,16 @@ def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=
         for j, i in enumerate(active):
             fe = lv[j]["mean"].mean() - targets[i]
             err[i] = fe / targets[i]
+            best[i] = min(best[i], abs(err[i]))
             accepted[i] = (e[i], lv[j])
             if fe < 0:
                 if side[i] == -1 and np.isfinite(fhi[i]):
                     fhi[i] *= 0.5
-                lo[i], flo[i], side[i] = e[i], fe, -1
+                lo[i], flo[i], tlo[i], side[i] = e[i], fe, fe, -1
             else:
                 if side[i] == 1 and np.isfinite(flo[i]):
                     flo[i] *= 0.5
-                hi[i], fhi[i], side[i] = e[i], fe, 1
+                hi[i], fhi[i], thi[i], side[i] = e[i], fe, fe, 1
         if log:
             log(f"  calibration {it + 1}: {active.size} level(s), max |error| "
                 f"{100 * np.max(np.abs(err[active])):.3f} % of target")
@@ -189,15 +209,17 @@ def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=
             i = int(np.flatnonzero(stuck)[0])
             raise CalibrationError(
                 f"calibration to {targets_pct[i]:g} %MVC did not converge: the force jumps across the target "
-                f"at E = {lo[i]:.5g}..{hi[i]:.5g} (a motor unit's recruitment step), the nearest mean force is "
-                f"{100 * (1 + err[i]) * targets[i] / mvc_n:.3g} %MVC ({100 * err[i]:+.2g} % of the target, "
-                f"allowed {100 * rtol:g} %); choose another target or more units (pool.n_units = "
-                f"{params.pool.n_units})")
+                f"at E = {lo[i]:.5g}..{hi[i]:.5g} (a motor unit's recruitment step: "
+                f"{100 * (targets[i] + tlo[i]) / mvc_n:.3g} -> {100 * (targets[i] + thi[i]) / mvc_n:.3g} %MVC), "
+                f"the nearest mean force is {100 * best[i]:.3g} % off the target (allowed {100 * rtol:g} %); "
+                f"choose another target or more units (pool.n_units = {params.pool.n_units})")
         active = np.flatnonzero(~met)
         if active.size == 0:
             break
         for i in active:
-            if np.isfinite(flo[i]) and np.isfinite(fhi[i]):
+            if np.isfinite(flo[i]) and np.isfinite(fhi[i]) and abs(err[i]) > 0.5 * prev[i]:
+                e[i] = 0.5 * (lo[i] + hi[i])  # the last step did not halve the error: bisect
+            elif np.isfinite(flo[i]) and np.isfinite(fhi[i]):
                 e[i] = hi[i] - fhi[i] * (hi[i] - lo[i]) / (fhi[i] - flo[i])
             else:
                 fe = err[i] * targets[i]
@@ -205,12 +227,12 @@ def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=
                 e[i] = min(max(cand, lo[i]), hi[i])
             if not lo[i] < e[i] < hi[i]:
                 e[i] = 0.5 * (lo[i] + hi[i])
+            prev[i] = abs(err[i])
     if active.size:
         i = int(active[np.argmax(np.abs(err[active]))])
         raise CalibrationError(
             f"calibration to {targets_pct[i]:g} %MVC did not converge in {max_iter} runs: the nearest mean "
-            f"force is {100 * (1 + err[i]) * targets[i] / mvc_n:.3g} %MVC ({100 * err[i]:+.2g} % of the "
-            f"target, allowed {100 * rtol:g} %)")
+            f"force is {100 * best[i]:.3g} % off the target (allowed {100 * rtol:g} %)")
     exc = np.array([a[0] for a in accepted])
     info = {"converged": True, "iterations": iterations, "max_error_pct": float(100 * np.max(np.abs(err))),
             "tolerance_pct": 100 * rtol}
@@ -238,6 +260,7 @@ def run_isometric(params: ModelParams, plant: Plant, *, excitations=None, target
         mvc = measure_mvc(params, plant, protocol, seed)
         if log:
             log(f"MVC force {mvc:.1f} N (E = 100, {protocol.trials} trials)")
+        _check_mvc(params, mvc)  # before calibrating against it
         targets = [float(x) for x in target_mvc_pct]
         exc, lv, calibration = calibrate(params, plant, targets, mvc, protocol, seed, log=log)
         res = None
@@ -255,6 +278,7 @@ def run_isometric(params: ModelParams, plant: Plant, *, excitations=None, target
         mvc = float(lv.pop()["mean"].mean())
         if log:
             log(f"MVC force {mvc:.1f} N (E = 100, {protocol.trials} trials, in the same batch)")
+        _check_mvc(params, mvc)
     levels = []
     for e, tgt, m in zip(exc, targets, lv):
         levels.append({

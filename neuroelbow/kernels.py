@@ -154,7 +154,7 @@ def phase_uniform(key, counter):
 
 
 # ========================================================================================
-# The Hill-type unit (MODEL.md section 3)
+# The Hill-type unit (docs/model.md §3)
 # ========================================================================================
 @ijit
 def force_length(lce, mp):
@@ -176,9 +176,9 @@ def active_state(gamma, lce, mp):
 @ijit
 def ce_velocity(f, q, fiso, lce, mp):
     """CE velocity dlce/dt in m/s (negative = shortening) given normalised force
-    f = F_ce / (q Fmax) (paper eqs. 5-6 as restated in MODEL.md section 3).
+    f = F_ce / (q Fmax) (paper eqs. 5-6 as restated in docs/model.md §3.6).
 
-    Eccentric branch: we implement MODEL.md's reading of the paper's eq. 6, with the
+    Eccentric branch: we implement docs/model.md's reading (§3.6) of the paper's eq. 6, with the
     lce_opt factor the printed formula omits and the denominator
     sigma (F_isom + v_shape), so both branches are in m/s, meet at v = 0, and the
     eccentric slope df/dv at v = 0 is sigma times the concentric one.  Beyond
@@ -213,16 +213,16 @@ def muscles_step_trial(i, t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn,
     sum of the units' tendon forces at the step's start).  State arrays (T, M, U)
     are updated in place at [i].
 
-    Discharge process (MODEL.md s.2): while E >= RTE the unit fires at
+    Discharge process (docs/model.md §2): while E >= RTE the unit fires at
     FR = min(g (E - RTE) + mfr, FR_max); at each discharge the next ISI is
     (1/FR)(1 + cv xi), floored at the refractory period, and the halved normalised
     rate nFR = (1/ISI)/FR_max/2 is held until the next discharge.  Discharges whose
     time falls in [t, t + dt) act within this step.
-    DECISION (MODEL.md s.2 first-discharge phase): a unit recruited during a run has
+    DECISION (docs/model.md §2 first-discharge phase): a unit recruited during a run has
     nFR = 0 until its first discharge, which falls at a uniformly random phase of
     its first ISI, so units never start in lockstep.
 
-    Contraction (MODEL.md s.3), explicit Euler: Ca2+ gamma with tau_act/tau_rel,
+    Contraction (docs/model.md §3), explicit Euler: Ca2+ gamma with tau_act/tau_rel,
     active state q(gamma, lce), tendon force from lse, CE velocity from the
     force-velocity relation at f = F_se / (q Fmax).
 

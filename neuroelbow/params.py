@@ -1,8 +1,8 @@
 """Model parameters: frozen dataclasses in SI units, each value with its source.
 
-Sources are the paper (`shared/seed`, "A Neuromuscular Elbow Model for Analysis of
-Force and Movement Variability in Slow Movements") or MODEL.md's restatement of it.
-Where MODEL.md says "decide", the decision is named here and marked DECISION, with
+Sources are the paper ("A Neuromuscular Elbow Model for Analysis of Force and
+Movement Variability in Slow Movements") as docs/model.md restates it.  Where the
+paper leaves a choice open, the decision is named here and marked DECISION, with
 the reason.  Vary a parameter with ``dataclasses.replace``; ``__post_init__``
 rejects values outside the range where the equations hold.
 
@@ -74,7 +74,7 @@ class _Validated:
 
 @dataclass(frozen=True)
 class PoolParams(_Validated):
-    """Motor-unit pool: recruitment, rate coding and discharge noise (MODEL.md section 2)."""
+    """Motor-unit pool: recruitment, rate coding and discharge noise (docs/model.md §2)."""
 
     n_units: int = field(default=60, metadata=_meta("", "paper eq. 7: n = 60", 1, 1000))
     recruitment_range: float = field(default=75.0, metadata=_meta("", "paper eq. 7: RR = 75", 1, 1e4, lo_open=True))
@@ -86,7 +86,7 @@ class PoolParams(_Validated):
     isi_cv: float = field(default=0.2, metadata=_meta("", "paper: Gaussian ISI noise with CV 0.2", 0, 0.5))
     refractory_s: float = field(default=0.005, metadata=_meta(
         "s",
-        "DECISION (MODEL.md s.2 'non-positive or tiny draw'): an ISI draw shorter than this "
+        "DECISION (docs/model.md §2 'non-positive or tiny draw'): an ISI draw shorter than this "
         "is floored to it. 5 ms is a motoneuron's absolute refractory period order; at "
         "41.6 pps it needs xi < -3.96 (p = 4e-5 per discharge), so the CV stays 0.2.",
         0.0005, 0.02))
@@ -101,7 +101,7 @@ class PoolParams(_Validated):
 
 @dataclass(frozen=True)
 class MuscleParams(_Validated):
-    """Hill-type activation and contraction of each motor unit (MODEL.md section 3)."""
+    """Hill-type activation and contraction of each motor unit (docs/model.md §3)."""
 
     c_mol_l: float = field(default=1.373e-4, metadata=_meta("mol/l", "paper eq. 1: c = 0.1373e-3", 0, 1, lo_open=True))
     tau_act_s: float = field(default=0.089, metadata=_meta("s", "paper eq. 1: tau_act = 89 ms", 0.002, 10))
@@ -116,11 +116,17 @@ class MuscleParams(_Validated):
     width: float = field(default=0.56, metadata=_meta("", "paper eq. 4: w = 0.56", 0, 5, lo_open=True))
     a_rel: float = field(default=0.41, metadata=_meta("", "paper eq. 5: A_rel = 0.41", 0, 10, lo_open=True))
     b_rel_per_s: float = field(default=5.2, metadata=_meta("1/s", "paper eq. 5: B_rel = 5.2", 0, 100, lo_open=True))
-    f_ecc: float = field(default=1.5, metadata=_meta("", "paper eq. 6: F_ecc = 1.5", 1, 10, lo_open=True))
-    sigma: float = field(default=2.0, metadata=_meta("", "paper eq. 6: sigma = 2", 0, 100, lo_open=True))
+    f_ecc: float = field(default=1.5, metadata=_meta(
+        "", "paper eq. 6: F_ecc = 1.5. Allowed (1, 3]: lengthening muscle holds 1.3-2 times its isometric "
+        "force (Katz 1939; Lombardi & Piazzesi 1990); beyond 3 the eccentric branch is no muscle's", 1, 3,
+        lo_open=True))
+    sigma: float = field(default=2.0, metadata=_meta(
+        "", "paper eq. 6: sigma = 2, the eccentric slope of force-velocity at v = 0 over the concentric one. "
+        "Allowed [1, 100]: the eccentric slope is the steeper one (Katz 1939: ~2-6); below 1 the "
+        "lengthening branch flattens toward a singular, force-free lengthening", 1, 100))
     f_lin_frac: float = field(default=0.95, metadata=_meta(
         "",
-        "DECISION (MODEL.md s.3 linear eccentric condition): beyond F_isom + f_lin_frac "
+        "DECISION (docs/model.md §3 linear eccentric condition): beyond F_isom + f_lin_frac "
         "(F_ecc - 1) F_isom the eccentric hyperbola is continued along its tangent, so "
         "velocity stays finite and C1. 0.95 keeps 95 % of the published curve.",
         0, 1, lo_open=True, hi_open=True))
@@ -130,17 +136,17 @@ class MuscleParams(_Validated):
 
 @dataclass(frozen=True)
 class PlantParams(_Validated):
-    """How the muscles attach to the MJCF forearm (MODEL.md sections 3 and 5)."""
+    """How the muscles attach to the MJCF forearm (docs/model.md §3 and §5)."""
 
     theta_ref_deg: float = field(default=90.0, metadata=_meta(
         "deg",
-        "DECISION (MODEL.md s.3): the elbow angle at which l_mtc = l_mtc_ref. 90 deg of "
+        "DECISION (docs/model.md §3): the elbow angle at which l_mtc = l_mtc_ref. 90 deg of "
         "flexion, where the paper's isometric data and most moment-arm data are taken.",
         0, 145))
     hold_angle_deg: float = field(default=90.0, metadata=_meta(
         "deg", "isometric hold angle; 90 deg = theta_ref gives the paper's l_mtc = 0.312 m", 0, 145))
     vertical_plane: bool = field(default=False, metadata=dict(
-        unit="", source="MODEL.md s.5: horizontal plane by default (gravity does not load "
+        unit="", source="docs/model.md §5: horizontal plane by default (gravity does not load "
         "the joint); True points gravity along the forearm's hanging direction"))
 
 

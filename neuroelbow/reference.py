@@ -64,7 +64,7 @@ def active_state(gamma, lce, p: ModelParams):
 
 
 def ce_velocity(f, q, fiso, lce, p: ModelParams):
-    """Force-velocity as MODEL.md restates it, vectorised (m/s, negative = shortening)."""
+    """Force-velocity as docs/model.md §3.6 restates it, vectorised (m/s, negative = shortening)."""
     m = p.muscle
     lopt = m.lce_opt_m
     f, q, fiso, lce = np.broadcast_arrays(*(np.asarray(a, float) for a in (f, q, fiso, lce)))

@@ -33,7 +33,7 @@ import numpy as np
 from . import __version__
 from . import engine
 from .io import Terminated, write_json_atomic
-from .isometric import IsometricProtocol, run_isometric
+from .isometric import IsometricProtocol, resting_force_pct, run_isometric
 from .measures import mean_sd
 from .movement import FIELDS, Field, FlexionPlan, build_inputs, inverse_table, run_flexion
 from .params import ModelParams, ParameterError, bad_value
@@ -460,6 +460,19 @@ def isometric(model: Model | None = None, *, excitation=None, target_mvc=None, t
     if not (isinstance(detail_trial, int) and -1 <= detail_trial < nlev * inputs["trials"]):
         raise bad_value("detail_trial", detail_trial, f"must be < {nlev * inputs['trials']} (the run's number of trials), or -1 for none")
     protocol.validate(model.plant.dt)
+    engine.check_memory((nlev + 1) * protocol.trials, protocol.nsteps(model.plant.dt), model.params.pool.n_units,
+                        detail=detail_trial >= 0, knob="lower trials or duration_s (--trials, --duration)")
+    if inputs["target_mvc_pct"] is not None:
+        # refuse targets below the resting force before the MVC trials run; the
+        # noise-free static MVC stands in for the measured one here (they differ by
+        # ~0.3 %), and calibrate() checks again against the measured MVC
+        floor = resting_force_pct(model.params, model.static_mvc_force_n)
+        for t in inputs["target_mvc_pct"]:
+            if t < floor:
+                raise ParameterError(f"target {t:g} %MVC lies below the resting force {floor:.3g} %MVC",
+                                     name="target_mvc_pct", value=t,
+                                     what=f"lies below the resting force {floor:.3g} %MVC (the force at E = 0, "
+                                          f"from the active-state floor muscle.q0)")
     if log:
         log(f"isometric: {nlev} level(s) x {protocol.trials} trials x {protocol.duration_s:g} s, seed {inputs['seed']}")
     t0 = time.perf_counter()

@@ -110,6 +110,9 @@ def test_force_velocity_strictly_monotonic(params, q, lce):
     flin = fiso * (1 + m.f_lin_frac * (m.f_ecc - 1))
     near = np.array([1 - 1e-6, 1.0, 1 + 1e-6])
     f = np.unique(np.concatenate([np.linspace(0, 3 * fiso, 3001), fiso * near, flin * near]))
+    # strictness is claimed at resolved separations: drop grid points within 1e-9 f_iso of
+    # a probe (e.g. a linspace point 1 ulp from f_iso, where v rounds to 0 on both)
+    f = f[np.concatenate([[True], np.diff(f) > 1e-9 * fiso])]
     assert f[0] == 0 and f[-1] > flin  # concentric, eccentric hyperbola and linear part all sampled
     v = _v_compiled(f, q, fiso, lce, mp)
     assert np.all(np.diff(v) > 0), (q, lce, f[np.argmin(np.diff(v))])

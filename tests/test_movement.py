@@ -4,8 +4,9 @@ import dataclasses
 
 import numpy as np
 import pytest
+from scipy import stats
 
-from neuroelbow.movement import Controller, Field, FlexionPlan, run_flexion
+from neuroelbow.movement import Field, FlexionPlan, run_flexion
 from neuroelbow.params import ParameterError
 
 
@@ -14,26 +15,50 @@ def test_noise_free_flexion_follows_plan(params, plant):
     phase is within 5 % of the plan and the final angle within 2 deg."""
     p = dataclasses.replace(params, pool=dataclasses.replace(params.pool, isi_cv=0.0))
     plan = FlexionPlan(speed_deg_s=10.0, amplitude_deg=40.0)
-    r, per, _ = run_flexion(p, plant, plan, Controller(), Field(), trials=2, seed=0)
+    r, per, _ = run_flexion(p, plant, plan, Field(), trials=2, seed=0)
     for t in per:
         assert t["mean_speed_deg_s"] == pytest.approx(10.0, rel=0.05)
         assert abs(t["final_angle_error_deg"]) < 2.0
 
 
-def test_noisy_flexion_reaches_target_with_positive_cv(params, plant):
-    r, per, _ = run_flexion(params, plant, FlexionPlan(speed_deg_s=5.0), Controller(), Field("constant", 1.0),
-                            trials=4, seed=1)
-    for t in per:
+def test_noisy_flexion_reaches_target_and_isi_noise_raises_speed_cv(params, plant):
+    """5 deg/s against 1 N m, 8 trials with the default ISI noise (CV 0.2) and the same
+    8 trials (same seed, so the same unit keys) with isi_cv = 0.
+
+    What is true without ISI noise: the run is NOT seed-independent.  Units recruited
+    during the movement start at a random first-discharge phase, and a unit adopts a
+    new rate only at its next discharge, so trials differ from the first steps on and
+    the speed CV is ~22 % (measured 20-25 % per trial, seeds 1-5), from recruitment and
+    rate steps, the controller and the plant.  ISI noise roughly doubles it (38-69 %
+    per trial).  Two checks that fail if the noise stopped reaching the movement (then
+    both runs would be the same, difference 0):
+    * paired: mean(CV_noisy - CV_free) > t_{0.999, n-1} SE, a one-sided paired t-test
+      at p < 0.001 (measured t = 12.2 against 4.79; 9.8-18.4 over seeds 1-5);
+    * every noisy trial above every noise-free one: with per-trial CVs ~N(52, 7) and
+      ~N(22, 1.5), P(a noisy trial < 25 %) ~ P(z < -3.9) ~ 5e-5 per trial (measured
+      min 38.4 against max 23.9)."""
+    plan, field = FlexionPlan(speed_deg_s=5.0), Field("constant", 1.0)
+    free = dataclasses.replace(params, pool=dataclasses.replace(params.pool, isi_cv=0.0))
+    n = 8
+    _, noisy, _ = run_flexion(params, plant, plan, field, trials=n, seed=1)
+    _, quiet, _ = run_flexion(free, plant, plan, field, trials=n, seed=1)
+    for t in noisy:
         assert abs(t["final_angle_error_deg"]) < 3.0
-        assert np.isfinite(t["cv_speed_pct"]) and t["cv_speed_pct"] > 0
         assert t["mean_speed_deg_s"] == pytest.approx(5.0, rel=0.15)
+    cv_n = np.array([t["cv_speed_pct"] for t in noisy])
+    cv_f = np.array([t["cv_speed_pct"] for t in quiet])
+    assert np.isfinite(cv_n).all() and np.isfinite(cv_f).all()
+    d = cv_n - cv_f
+    se = d.std(ddof=1) / np.sqrt(n)
+    assert d.mean() > stats.t.ppf(0.999, n - 1) * se, (cv_n, cv_f)
+    assert cv_n.min() > cv_f.max(), (cv_n, cv_f)
 
 
 def test_flexor_force_rises_with_resistance(params, plant):
     plan = FlexionPlan(speed_deg_s=5.0)
     forces, pct = [], []
     for level in (0.0, 1.0, 2.0, 4.0):
-        r, _, _ = run_flexion(params, plant, plan, Controller(), Field("constant", level), trials=3, seed=2)
+        r, _, _ = run_flexion(params, plant, plan, Field("constant", level), trials=3, seed=2)
         forces.append(r["mean_flexor_force_n"]["mean"])
         pct.append(r["mean_flexor_mvc_pct"]["mean"])
     assert np.all(np.diff(forces) > 0) and np.all(np.diff(pct) > 0)

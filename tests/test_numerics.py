@@ -4,6 +4,7 @@ fast lengthening, property-based checks, and the run-time guards."""
 import dataclasses
 import math
 
+import numba
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -11,6 +12,7 @@ from hypothesis import strategies as st
 
 from neuroelbow import engine
 from neuroelbow import kernels as K
+from neuroelbow import reference as R
 from neuroelbow.isometric import IsometricProtocol, run_isometric
 from neuroelbow.params import ModelParams, MuscleParams, PoolParams
 from neuroelbow.plant import Plant, default_mjcf_path
@@ -44,7 +46,7 @@ def test_fast_imposed_lengthening_exercises_eccentric_branch_without_blowing_up(
     elbow speed) for 40 ms, from rest and from active states: the units go eccentric,
     some beyond the linear condition, and every state and force stays finite and
     below F_ecc Fmax (plus the 1 ms Euler overshoot, bounded here by 2 Fmax)."""
-    keys = engine.trial_keys(0, 0, 0, [0], 2, 60)
+    keys = engine.trial_keys(0, 0, [0], 2, 60)
     ee = np.array([[e, e]])
     lm = np.full((1, 2), 0.312)
     st_, (rte, fmax, kse), mp = engine.build_state(params, keys, ee, lm)
@@ -66,22 +68,130 @@ def test_fast_imposed_lengthening_exercises_eccentric_branch_without_blowing_up(
     assert ecc > 0 and lin > 0
 
 
+def _impose_lengthening(params, e, speed_m_s, stretch_m, pre=50, post=100):
+    """Both muscles at constant excitation e; l_mtc held at 0.312 m for pre steps,
+    lengthened at speed_m_s by stretch_m, then held for post steps (dt = 1 ms).
+    Returns the units' tendon forces F (nsteps, M, U) at each step's start, whether
+    each unit was eccentric (f > f_iso) at some step of the ramp (M, U), and the
+    ramp's steps [k0, k1)."""
+    keys = engine.trial_keys(0, 0, [0], 2, 60)
+    ee = np.array([[e, e]])
+    st_, (rte, fmax, kse), mp = engine.build_state(params, keys, ee, np.full((1, 2), 0.312))
+    ramp = int(round(stretch_m / speed_m_s / 1e-3))
+    n = pre + ramp + post
+    force = np.zeros((1, 2))
+    F = np.zeros((n,) + st_.l.shape[1:])
+    ecc = np.zeros(st_.l.shape[1:], bool)
+    for k in range(n):
+        lmk = np.full((1, 2), 0.312 + speed_m_s * max(0, min(k - pre, ramp)) * 1e-3)
+        fiso = R.force_length(st_.l[0], params)  # at the step's start, as the kernel sees it
+        K.step_muscles(k * 1e-3, 1e-3, ee, lmk, rte, fmax, kse, keys, mp, st_.g, st_.l, st_.n, st_.tn, st_.c,
+                       st_.out_f, st_.out_q, st_.out_s, force)
+        F[k] = st_.out_f[0]
+        if pre <= k < pre + ramp:
+            ecc |= st_.out_f[0] / (st_.out_q[0] * fmax) > fiso
+    return F, ecc, (pre, pre + ramp)
+
+
+def _longest_alternation(x):
+    """Longest run of consecutive samples that are each a strict local extremum, i.e.
+    successive differences alternating in sign (per column of x (n, ...))."""
+    s = np.sign(np.diff(x, axis=0))
+    alt = s[1:] * s[:-1] < 0
+    run = best = np.zeros(alt.shape[1:], int)
+    for a in alt:
+        run = np.where(a, run + 1, 0)
+        best = np.maximum(best, run)
+    return best
+
+
+# Known defect (why the fast cases fail): the explicit-Euler CE update oscillates where
+# dt |dv/dlce| > 1 and is unstable where > 2.  The eccentric hyperbola steepens towards
+# its asymptote F_ecc, and its linear continuation beyond f_lin (95 % of the way there)
+# keeps the tangent there, ~400x the slope at f_iso; with the tendon's stiffness
+# 2 sqrt(f/q) / lse_max per q Fmax this is crossed first by low-q (unrecruited) units,
+# from ~0.012-0.015 m/s of l_mtc lengthening (17-21 deg/s at r = 0.04 m); at 0.5 m/s
+# the overshoot even slackens tendons.
+_CHATTER = ("known defect: the explicit-Euler CE update chatters on the steep eccentric branch "
+            "from ~0.012-0.015 m/s of lengthening (17-21 deg/s at r = 0.04 m); "
+            "to be fixed by a semi-implicit CE update")
+
+
+@pytest.mark.parametrize("speed_m_s, stretch_m, e", [
+    pytest.param(0.005, 0.010, 0.0, id="7deg/s-rest"),
+    pytest.param(0.005, 0.010, 10.0, id="7deg/s-E10"),
+    pytest.param(0.005, 0.010, 60.0, id="7deg/s-E60"),
+    pytest.param(0.020, 0.010, 10.0, id="29deg/s-E10", marks=pytest.mark.xfail(strict=True, reason=_CHATTER)),
+    pytest.param(0.5, 0.020, 0.0, id="0.5m/s-rest", marks=pytest.mark.xfail(strict=True, reason=_CHATTER)),
+    pytest.param(0.5, 0.020, 60.0, id="0.5m/s-E60", marks=pytest.mark.xfail(strict=True, reason=_CHATTER)),
+])
+def test_imposed_lengthening_force_does_not_chatter(params, speed_m_s, stretch_m, e):
+    """Imposed lengthening (speed at r = 0.04 m in the id): no unit's force alternates
+    step to step, and no taut tendon goes slack.
+
+    Why at most 3 alternations in a row: each unit is a first-order system
+    (lce' = v(F(lce, l_mtc) / (q Fmax))) driven by slow inputs: l_mtc, here linear in
+    time with two corners, and gamma (so q), whose slope jumps only at the unit's own
+    discharges (>= 5 ms apart, the refractory floor).  Between those events the exact
+    force is smooth, and sampled every 1 ms its successive differences change sign
+    only at its extrema, which those slow inputs set.  A local extremum at each of
+    several consecutive samples can only come from coinciding events: at most a smooth
+    extremum, a discharge and a ramp corner within 3 samples.  A run of 4 or more is
+    the 500 Hz alternation of an unstable explicit update.  Measured: at most 2 at
+    7 deg/s; 34-37 where it chatters.
+
+    Why no slack tendon: in the continuous model F -> 0 means f -> 0 < f_iso, where
+    the CE shortens (v < 0) while l_mtc lengthens, which stretches the tendon: F > 0
+    is invariant, so a taut unit whose force reaches exactly 0 was overshot by the
+    step.  The slow cases also check the eccentric branch is exercised (every unit
+    has f > f_iso during the ramp), so passing is not vacuous."""
+    F, ecc, (k0, k1) = _impose_lengthening(params, e, speed_m_s, stretch_m)
+    assert ecc.all()
+    runs = _longest_alternation(F[k0:])
+    assert runs.max() <= 3, (f"unit force alternates for {runs.max()} steps in a row "
+                             f"(muscle, unit) = {np.unravel_index(runs.argmax(), runs.shape)}")
+    taut = F[k0] > 0
+    assert taut.all()
+    went_slack = (F[k0 + 1:k1 + 1] == 0).any(axis=0) & taut
+    assert not went_slack.any(), f"{went_slack.sum()} taut units went slack while being lengthened"
+
+
+@numba.njit(cache=True)
+def _v_compiled(f, q, fiso, lce, mp):
+    """kernels.ce_velocity inlined into a numba caller, as the compiled loops use it."""
+    out = np.empty(f.size)
+    for k in range(f.size):
+        out[k] = K.ce_velocity(f[k], q, fiso, lce, mp)
+    return out
+
+
 @settings(max_examples=60, deadline=None)
-@given(q=st.floats(0.005, 1.0), lce_rel=st.floats(0.5, 1.5), a_rel=st.floats(0.05, 2.0),
-       f_ecc=st.floats(1.05, 3.0), sigma=st.floats(0.5, 5.0), f_lin=st.floats(0.5, 0.99))
+@given(q=st.floats(1e-4, 1.0), lce_rel=st.floats(0.5, 1.5), a_rel=st.floats(0.05, 2.0),
+       f_ecc=st.floats(1.05, 3.0), sigma=st.floats(1.0, 5.0), f_lin=st.floats(0.5, 0.99))
 def test_force_velocity_properties_over_parameter_ranges(q, lce_rel, a_rel, f_ecc, sigma, f_lin):
-    """For any parameters in range: v is finite, v(F_isom) = 0, strictly increasing in f,
-    and continuous at F_isom and at the linear condition."""
+    """For any parameters in range: v is finite, v(F_isom) = 0, STRICTLY increasing in f
+    (analytically dv/df > 0 on every piece when q > 0; the grid, spacing <= 0.03 f_iso
+    plus points 1e-6 f_iso either side of f_iso and f_lin, keeps each step ~1e4 times
+    above v's round-off even at q = 1e-4), continuous at F_isom and at the linear
+    condition, and the NumPy twin equals the compiled kernel to 4 ulp of max |v| (same
+    expressions in the same order, IEEE double, no FMA contraction)."""
     m = dataclasses.replace(MuscleParams(), a_rel=a_rel, f_ecc=f_ecc, sigma=sigma, f_lin_frac=f_lin)
-    mp = K.pack_params(ModelParams(muscle=m))
+    p = ModelParams(muscle=m)
+    mp = K.pack_params(p)
     lce = lce_rel * m.lce_opt_m
     fiso = K.force_length(lce, mp)
-    f = np.concatenate([np.linspace(0, 3 * f_ecc * fiso, 400), [fiso]])
-    v = np.array([K.ce_velocity(x, q, fiso, lce, mp) for x in np.sort(f)])
+    flin = fiso * (1 + f_lin * (f_ecc - 1))
+    near = np.array([1 - 1e-6, 1.0, 1 + 1e-6])
+    f = np.unique(np.concatenate([np.linspace(0, 3 * f_ecc * fiso, 400), fiso * near, flin * near]))
+    # strictness is claimed at resolved separations: drop grid points within 1e-9 f_iso of
+    # a probe (e.g. a linspace point 1 ulp from f_iso, where v rounds to 0 on both)
+    f = f[np.concatenate([[True], np.diff(f) > 1e-9 * fiso])]
+    v = _v_compiled(f, q, fiso, lce, mp)
     assert np.isfinite(v).all()
     assert K.ce_velocity(fiso, q, fiso, lce, mp) == 0.0
-    assert np.all(np.diff(v) >= 0) and v[-1] > v[0]
-    flin = fiso * (1 + f_lin * (f_ecc - 1))
+    assert np.all(np.diff(v) > 0)
+    np.testing.assert_allclose(R.ce_velocity(f, q, fiso, lce, p), v, rtol=0,
+                               atol=4 * np.finfo(float).eps * np.abs(v).max())
     for x in (fiso, flin):
         h = 1e-9 * max(x, 1e-9)
         lo, hi = K.ce_velocity(x - h, q, fiso, lce, mp), K.ce_velocity(x + h, q, fiso, lce, mp)
@@ -109,22 +219,23 @@ def test_recruitment_properties_over_parameter_ranges(n, rr, rf, e, g, mfr, extr
 
 
 def test_joint_leaving_its_range_stops_the_run_with_a_clear_error(params, tmp_path):
-    """An MJCF without joint limits and a strong flexor: the guard stops the run, naming
-    the trial, the time and the state."""
-    xml = default_mjcf_path().read_text().replace('limited="true"', 'limited="false"')
+    """An MJCF whose joint limit is far too soft to stop a strong flexor (time constant
+    1 s): the guard stops the run, naming the trial, the time and the state."""
+    xml = default_mjcf_path().read_text().replace('limited="true"', 'limited="true" solreflimit="1 1"')
+    assert 'solreflimit="1 1"' in xml
     p = tmp_path / "nolimit.xml"
     p.write_text(xml)
     plant = Plant.load(params.plant, path=p)
-    keys = engine.trial_keys(0, 0, 0, [0, 1], 2, 60)
+    keys = engine.trial_keys(0, 0, [0, 1], 2, 60)
     with pytest.raises(engine.SimulationError, match=r"trial 0 stopped at t = .* s with the joint leaving its range"):
         engine.run(params, plant, keys, 3000, movement=_push(params, plant, 3000))
 
 
 def _push(params, plant, nsteps):
-    from neuroelbow.movement import Controller, Field, FlexionPlan, build_inputs
+    from neuroelbow.movement import Field, FlexionPlan, build_inputs
 
-    mv, _, _ = build_inputs(params, plant, FlexionPlan(start_deg=100, amplitude_deg=40, speed_deg_s=20),
-                            Controller(feedback=False), Field())
+    p = dataclasses.replace(params, controller=dataclasses.replace(params.controller, feedback=False))
+    mv, _, _ = build_inputs(p, plant, FlexionPlan(start_deg=100, amplitude_deg=40, speed_deg_s=20), Field())
     plan = np.zeros((4, nsteps))
     plan[2] = 60.0  # 60 N m of feed-forward flexion torque: nothing holds the arm
     return dataclasses.replace(mv, plan=plan)
@@ -141,6 +252,6 @@ def test_nonfinite_state_stops_the_run_with_a_clear_error(params, plant, monkeyp
         return st_, consts, mp
 
     monkeypatch.setattr(engine, "build_state", poisoned)
-    keys = engine.trial_keys(0, 0, 0, [0, 1], 2, 60)
+    keys = engine.trial_keys(0, 0, [0, 1], 2, 60)
     with pytest.raises(engine.SimulationError, match=r"trial 1 stopped at t = 0.000 s with a non-finite state"):
         engine.run(params, plant, keys, 100, excitation=np.array([[10.0, 0.0]]))

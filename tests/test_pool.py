@@ -1,4 +1,4 @@
-"""Pool constants and rate coding against the formulas of MODEL.md section 2."""
+"""Pool constants and rate coding against the formulas of docs/model.md §2."""
 
 import numpy as np
 import pytest

@@ -27,7 +27,7 @@ def _err(values):
 
 def plot_fig3(result: dict, path) -> None:
     """The paper's Fig. 3: SD (a) and CV (b) of force vs mean force, mean +- SD across
-    trials, with Moritz et al. 2005's CV overlaid (MODEL.md section 4)."""
+    trials, with Moritz et al. 2005's CV overlaid (docs/model.md §4)."""
     mvc = result["mvc_force_n"]
     lv = result["levels"]
     mean_pct = [x["mean_force_mvc_pct"] for x in lv]

@@ -1,0 +1,310 @@
+"""Compiled paths against plain-Python twins (issue item 24): the movement controller
+inside kernels.simulate, the fused isometric loop, vertical-plane gravity, determinism
+across thread counts and chunking, and the planned flexion profile."""
+
+import dataclasses
+import math
+
+import mujoco
+import numba
+import numpy as np
+import pytest
+
+from neuroelbow import engine
+from neuroelbow import kernels as K
+from neuroelbow import movement
+from neuroelbow import reference as R
+from neuroelbow.movement import Field, FlexionPlan
+from neuroelbow.params import ModelParams, PlantParams
+from neuroelbow.plant import Plant
+
+EPS = np.finfo(float).eps
+
+# A short plan that moves early: 0.1 s hold, 0.2 s ramp to 10 deg/s, so a few hundred
+# steps cover the hold, the delayed feedback switching on (k >= delay = 60 steps), the
+# ramp and the constant speed.
+SHORT = FlexionPlan(start_deg=40, amplitude_deg=40, speed_deg_s=10, ramp_s=0.2, hold_before_s=0.1)
+
+
+def _bilinear(force, lmtc, table, grid):
+    """The inverse table at (lmtc, force), written independently of the kernel: the
+    same clamping to the table (E saturates at its edges), np.interp along force on
+    the two bracketing length rows, then along length."""
+    l0, dl, df = grid
+    nl, nf = table.shape
+    x = min(max((lmtc - l0) / dl, 0.0), nl - 1.000001)
+    y = min(max(force / df, 0.0), nf - 1.000001)
+    i, j = int(x), int(y)
+    rows = [np.interp(y, [j, j + 1], table[r, j:j + 2]) for r in (i, i + 1)]
+    return float(np.interp(x, [i, i + 1], rows))
+
+
+def test_interp_excitation_matches_numpy_bilinear(params, plant):
+    """kernels.interp_excitation equals an independent bilinear interpolation at 2000
+    random (length, force) points, a tenth of them outside the table (clamped), and
+    reproduces the table at its nodes.  Both are convex combinations of four table
+    values <= 100 written in different algebraic forms, each with ~3 roundings: we
+    allow 4 ulp of the table's maximum (8.9e-14).  Measured: 2.8e-14."""
+    table, grid, _ = movement.inverse_table(params, plant)
+    l0, dl, df = grid
+    nl, nf = table.shape
+    rng = np.random.default_rng(0)
+    lens = rng.uniform(l0 - 0.05 * nl * dl, l0 + 1.05 * (nl - 1) * dl, 2000)
+    forces = rng.uniform(-0.05 * nf * df, 1.05 * (nf - 1) * df, 2000)
+    a = np.array([K.interp_excitation(f, lm, table, l0, dl, df) for f, lm in zip(forces, lens)])
+    b = np.array([_bilinear(f, lm, table, grid) for f, lm in zip(forces, lens)])
+    np.testing.assert_allclose(a, b, rtol=0, atol=4 * EPS * np.abs(table).max())
+    for i, j in ((0, 0), (3, 17), (12, 500), (nl - 2, nf - 2)):
+        assert K.interp_excitation(j * df, l0 + i * dl, table, l0, dl, df) == pytest.approx(table[i, j], abs=1e-13)
+
+
+def _controller_twin(params, plant, mv, keys, nsteps, delay_error=0):
+    """What kernels.simulate does with the movement controller, as a plain Python loop
+    per trial and per step: read qpos/qvel from the trial's MjData; l_mtc from the
+    angle; feed-forward torque plus PD feedback on the angle and speed errors `delay`
+    steps old; flexor/extensor forces above the co-contraction force; excitations from
+    the inverse table (NumPy bilinear); the NumPy twin of the units; ctrl = muscle
+    forces (summed in unit order, as the kernel does), qfrc_applied = the field's
+    torque at the current speed; mujoco.mj_step; record.  delay_error shifts the
+    feedback delay, to show the comparison can see a one-step slip."""
+    T = keys.shape[0]
+    r_f, r_e = plant.moment_arms_m
+    th_ref = math.radians(params.plant.theta_ref_deg)
+    lref = params.muscle.l_mtc_ref_m
+    th0 = mv.theta0_rad
+    lm0 = np.array([lref - r_f * (th0 - th_ref), lref + r_e * (th0 - th_ref)])
+    st, (rte, fmax, kse), _ = engine.build_state(params, keys, np.broadcast_to(mv.e_init, (T, 2)),
+                                                 np.broadcast_to(lm0, (T, 2)))
+    trials = plant.make_trials(T, isometric=False, theta0_rad=th0)
+    kp, kd, f_cc, _, delay, feedback = mv.ctl
+    delay = int(delay) + delay_error
+    kind, level, omega0 = mv.field
+    out = np.zeros((T, K.NCHANNEL, nsteps))
+    for i in range(T):
+        twin = R.Twin(params, rte, fmax, kse, keys[i])
+        d = trials.datas[i]
+        g, l, n, tn, c = st.g[i], st.l[i], st.n[i], st.tn[i], st.c[i]
+        ths, oms = [], []
+        for k in range(nsteps):
+            th, om = float(d.qpos[0]), float(d.qvel[0])
+            ths.append(th)
+            oms.append(om)
+            lm = np.array([lref - r_f * (th - th_ref), lref + r_e * (th - th_ref)])
+            tau = mv.plan[2, k]
+            if feedback and k >= delay:
+                tau += kp * (mv.plan[0, k - delay] - ths[k - delay]) + kd * (mv.plan[1, k - delay] - oms[k - delay])
+            ff = f_cc + max(tau, 0.0) / r_f
+            fe = f_cc + max(-tau, 0.0) / r_e
+            e = np.array([_bilinear(ff, lm[0], mv.inv_table, mv.inv_grid),
+                          _bilinear(fe, lm[1], mv.inv_table, mv.inv_grid)])
+            fse, _, _ = twin.step(k * plant.dt, plant.dt, e[:, None], lm[:, None], g, l, n, tn, c)
+            force = [sum(fse[m].tolist()) for m in range(2)]
+            if kind == K.FIELD_CONSTANT:
+                tres = -level * math.tanh(om / omega0)
+            elif kind == K.FIELD_VISCOUS:
+                tres = -level * om
+            else:
+                tres = 0.0
+            d.ctrl[:] = force
+            d.qfrc_applied[0] = tres
+            mujoco.mj_step(plant.model, d)
+            out[i, :, k] = (force[0], force[1], e[0], e[1], d.sensor("elbow_angle").data[0],
+                            d.sensor("elbow_velocity").data[0], d.sensor("elbow_torque").data[0],
+                            -d.qfrc_constraint[0], tres)
+    return out
+
+
+@pytest.mark.parametrize("vertical, field", [
+    pytest.param(False, Field("constant", 1.0), id="horizontal-constant-field"),
+    pytest.param(True, Field("viscous", 0.5), id="vertical-viscous-field"),
+])
+def test_movement_controller_matches_python_twin(vertical, field):
+    """800 steps of 2 trials of the compiled closed loop (engine.run, movement
+    controller) against the plain-Python twin above, channel by channel.
+
+    Tolerance, from round-off: the twin uses the NumPy muscles (same operations, same
+    order) and sums unit forces in the kernel's order; the designed difference is the
+    bilinear's algebraic form, a few ulp of E (measured 4e-16 relative), which puts
+    the angle 1 ulp apart now and then.  The muscle force is ill-conditioned in the
+    angle: l_se = l_mtc - l_ce - slack is ~3 mm of 312 mm, so one ulp of l_mtc
+    (5.5e-17 m) moves every unit's force by 2 ulp / l_se, ~4e-14 of the muscle force
+    (seen as isolated steps where both forces jump by ~4e-12 N and come back).  The
+    loop is dissipative (force-velocity, joint damping, PD feedback), so these add up
+    over a few ulp rather than grow: we allow 1e-12 of each channel's largest
+    |value| (25 ulp of l_mtc for the forces); torques, differences of the muscles'
+    moments, are scaled by the moments' size r_f max F_f + r_e max F_e.  Measured
+    (800 steps): forces <= 8.3e-14, velocity <= 4.9e-14, torques <= 5.5e-14 of that
+    scale; over 1600 steps <= 1.4e-13.  A one-step slip of the feedback delay changes
+    the flexor force by > 4e-4 of its size (checked below at 1e-6): six orders above
+    the tolerance."""
+    params = ModelParams(plant=PlantParams(vertical_plane=vertical))
+    plant = Plant.load(params.plant)
+    mv, _, _ = movement.build_inputs(params, plant, SHORT, field)
+    nsteps = 800
+    keys = engine.trial_keys(4, engine.STREAM_FLEX, np.arange(2), 2, params.pool.n_units)
+    hist = engine.run(params, plant, keys, nsteps, movement=mv).hist
+    twin = _controller_twin(params, plant, mv, keys, nsteps)
+    assert np.ptp(hist[:, K.CH_ANGLE]) > math.radians(1.0)  # it moved
+    assert np.abs(hist[:, K.CH_RESIST]).max() > 0.01  # the field acted
+    r_f, r_e = plant.moment_arms_m
+    moments = r_f * np.abs(hist[:, K.CH_F_FLEX]).max() + r_e * np.abs(hist[:, K.CH_F_EXT]).max()
+    for ch, name in enumerate(K.CHANNELS):
+        torque = ch in (K.CH_TORQUE, K.CH_HOLD, K.CH_RESIST)
+        scale = moments if torque else np.abs(hist[:, ch]).max()
+        np.testing.assert_allclose(hist[:, ch], twin[:, ch], rtol=0, atol=1e-12 * scale, err_msg=name)
+    slipped = _controller_twin(params, plant, mv, keys, nsteps, delay_error=1)
+    assert np.abs(slipped[:, K.CH_F_FLEX] - hist[:, K.CH_F_FLEX]).max() > 1e-6 * np.abs(hist[:, K.CH_F_FLEX]).max()
+
+
+def test_fused_isometric_loop_matches_straightforward(params, plant):
+    """engine.run (the fused compiled loop) against reference.run_isometric_straightforward
+    (NumPy twin per trial and step, mujoco.mj_step) for 1000 steps of 3 trials at
+    different flexor/extensor excitations.  The units' updates are the same operations
+    in the same order; the muscle force differs only in the order of summing the 60
+    positive unit forces (sequential vs NumPy's pairwise), which changes a sum by at
+    most (U - 1) eps of itself; the force feeds back only through the held angle (the
+    hold constraint keeps it within 3e-5 rad of 90 deg), so it does not accumulate.
+    We allow (U - 1) eps = 1.3e-14 relative, per sample.  Measured: 8.6e-16."""
+    keys = engine.trial_keys(2, engine.STREAM_LEVELS, np.arange(3), 2, params.pool.n_units)
+    ex = np.array([[20.0, 5.0], [60.0, 0.0], [3.0, 40.0]])
+    nsteps = 1000
+    fused = engine.run(params, plant, keys, nsteps, excitation=ex).channel("flexor_force_n")
+    ref = R.run_isometric_straightforward(params, plant, keys, ex, nsteps)
+    assert (ref > 0).all()
+    rel = np.abs(fused - ref) / ref
+    assert rel.max() <= (params.pool.n_units - 1) * EPS, rel.max()
+
+
+@pytest.mark.parametrize("vertical", [True, False])
+def test_gravity_torque_matches_mujoco(vertical):
+    """Plant.gravity_torque_nm against MuJoCo's own gravity: -qfrc_bias after mj_forward
+    with qvel = 0 (no Coriolis term), at 13 angles across the joint range and at 90 deg.
+    Vertical plane: -m g l_c sin(theta), peak 1.6 x 9.81 x 0.17 = 2.67 N m at 90 deg; horizontal:
+    zero (gravity along the hinge axis).  Both evaluate one closed form, MuJoCo
+    through the body's rotation and a cross product (~10 roundings of values <= 2.67):
+    we allow 1e-13 N m (~40 ulp of the peak).  Any modelling slip (sign, l_c, mass,
+    g = 9.80665 instead of 9.81: 9e-4 N m) is orders above.  Measured: 4.4e-16 N m."""
+    plant = Plant.load(PlantParams(vertical_plane=vertical))
+    lo, hi = plant.range_rad
+    thetas = np.append(np.linspace(lo, hi, 13), math.radians(90.0))
+    d = mujoco.MjData(plant.model)
+    mj = []
+    for th in thetas:
+        d.qpos[0] = th
+        d.qvel[0] = 0.0
+        mujoco.mj_forward(plant.model, d)
+        mj.append(-d.qfrc_bias[0])
+    mj = np.array(mj)
+    np.testing.assert_allclose(plant.gravity_torque_nm(thetas), mj, rtol=0, atol=1e-13)
+    if vertical:
+        assert mj[-1] == pytest.approx(-1.6 * 9.81 * 0.17, rel=1e-12)  # the MJCF's body, at 90 deg
+        assert np.all(mj[1:] < 0)  # pulls towards full extension (hanging)
+    else:
+        assert np.all(mj == 0)
+
+
+def test_flexion_bit_identical_across_threads_and_chunks(params, plant):
+    """5 trials of 2000 steps of closed-loop flexion: 2 threads with chunks of 1000 steps,
+    1 thread with chunks of 137 (not a divisor of anything here, so chunks cut the
+    feedback delay line at shifting places) and 2 threads one step per chunk all give
+    the same hist, bit for bit: a trial's arithmetic does not depend on scheduling, and
+    the delay lines and unit state survive chunk boundaries."""
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("needs numba with >= 2 threads")
+    mv, _, _ = movement.build_inputs(params, plant, SHORT, Field("constant", 1.0))
+    keys = engine.trial_keys(3, engine.STREAM_FLEX, np.arange(5), 2, params.pool.n_units)
+    nsteps = 2000
+    old = numba.get_num_threads()
+    try:
+        runs = {}
+        for threads, chunk in ((2, 1000), (1, 137), (2, 1)):
+            numba.set_num_threads(threads)
+            runs[threads, chunk] = engine.run(params, plant, keys, nsteps, movement=mv, chunk_steps=chunk).hist
+    finally:
+        numba.set_num_threads(old)
+    ref = runs[2, 1000]
+    assert not np.array_equal(ref[0], ref[1])  # the trials differ: the comparison is not trivial
+    for k, h in runs.items():
+        np.testing.assert_array_equal(h, ref, err_msg=str(k))
+
+
+# --- the planned flexion ------------------------------------------------------------------
+def _s(x):
+    return 10 * x ** 3 - 15 * x ** 4 + 6 * x ** 5  # minimum-jerk 0 -> 1
+
+
+def _ds(x):
+    return 30 * x ** 2 - 60 * x ** 3 + 30 * x ** 4  # its derivative
+
+
+def _S(x):
+    return 2.5 * x ** 4 - 3 * x ** 5 + x ** 6  # its integral from 0
+
+
+PLANS = [
+    pytest.param(FlexionPlan(), id="default"),
+    pytest.param(FlexionPlan(start_deg=30, amplitude_deg=90, speed_deg_s=90 / 17.5), id="benchmark"),
+    pytest.param(FlexionPlan(start_deg=10, amplitude_deg=37, speed_deg_s=7.3, ramp_s=0.37, hold_before_s=0.23,
+                             hold_after_s=0.41), id="off-grid"),
+]
+
+
+@pytest.mark.parametrize("dt", [1e-3, 5e-4])
+@pytest.mark.parametrize("plan", PLANS)
+def test_flexion_plan_sample(plan, dt):
+    """FlexionPlan.sample against the closed-form plan: speed v s(x) on the ramp up,
+    v on the constant phase, v (1 - s(y)) on the ramp down (s the minimum-jerk
+    polynomial 10x^3 - 15x^4 + 6x^5), acceleration (v / t_r) (30x^2 - 60x^3 + 30x^4) and
+    its mirror, angle theta0 + v t_r S(x) + v (t - t2) + v t_r (y - S(y)) (S = integral
+    of s).  "off-grid" has phase boundaries between samples."""
+    th, w, a = plan.sample(dt)
+    t = np.arange(th.size) * dt
+    th0 = math.radians(plan.start_deg)
+    amp = math.radians(plan.amplitude_deg)
+    v = math.radians(plan.speed_deg_s)
+    tr = plan.ramp_s
+    t1 = plan.hold_before_s
+    t2 = t1 + tr
+    t3 = t2 + plan.constant_s
+    t4 = t3 + tr
+    assert t[-1] == pytest.approx(plan.duration_s, abs=dt / 2)
+    x = np.clip((t - t1) / tr, 0, 1)
+    y = np.clip((t - t3) / tr, 0, 1)
+
+    # ends: starts at start_deg exactly and ends at start + amplitude (its rescale is one
+    # multiply, one divide and one add, each correctly rounded: <= 2 ulp; measured 0)
+    assert th[0] == th0
+    assert abs(th[-1] - (th0 + amp)) <= 2 * np.spacing(th0 + amp)
+    hold0, hold1 = t < t1, t >= t4
+    assert np.all(th[hold0] == th0) and np.all(th[hold1] == th[-1])
+    assert np.all(w[hold0 | hold1] == 0) and np.all(a[hold0 | hold1] == 0)
+    assert w[0] == 0 and w[-1] == 0
+
+    # speed and acceleration: the same polynomials at the same x, so equal to a few ulp
+    # of their peaks (v; 1.875 v / t_r)
+    const = (t >= t2) & (t < t3)
+    assert np.all(w[const] == v) and np.all(a[const] == 0)
+    np.testing.assert_allclose(w, v * (_s(x) - _s(y)), rtol=0, atol=8 * EPS * v)
+    np.testing.assert_allclose(a, v / tr * (_ds(x) - _ds(y)), rtol=0, atol=8 * EPS * 1.875 * v / tr)
+    assert w.max() == v and w.min() == 0
+
+    # acceleration is the derivative of speed: the central difference's error is
+    # dt^2 / 6 |w'''| <= dt^2 / 6 * 60 v / t_r^3 (|s'''| <= 60; w is C2 across the phase
+    # joins, s' = s'' = 0 at both ends, so the bound holds there too), plus round-off
+    # 2 eps v / dt.  Measured: 98.8 % of the bound at dt = 1 ms (it is attained next to
+    # the joins).
+    fd = (w[2:] - w[:-2]) / (2 * dt)
+    bound = dt ** 2 / 6 * 60 * v / tr ** 3 + 2 * EPS * v / dt
+    assert np.abs(fd - a[1:-1]).max() <= bound
+
+    # the integral of speed is the angle change: the trapezoid rule's error is at most
+    # dt^2 / 12 * integral |w''| = dt^2 / 12 * TV(a) = dt^2 / 12 * 4 * 1.875 v / t_r
+    # (a rises to its peak and back on each ramp); measured 1e-16 (Euler-Maclaurin: w'
+    # vanishes at every join, so the leading term cancels)
+    trap_bound = dt ** 2 / 12 * 4 * 1.875 * v / tr
+    assert abs(np.sum(0.5 * (w[1:] + w[:-1])) * dt - (th[-1] - th0)) <= trap_bound
+    # ... and sample by sample against the exact angle (measured 2.7e-8 rad at 1 ms,
+    # bound 1.1e-7 rad); the exact plan ends at start + amplitude
+    exact = th0 + v * tr * _S(x) + v * np.clip(t - t2, 0, t3 - t2) + v * tr * (y - _S(y))
+    assert exact[-1] == pytest.approx(th0 + amp, abs=4 * np.spacing(th0 + amp))
+    assert np.abs(th - exact).max() <= trap_bound
