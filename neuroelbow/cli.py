@@ -149,7 +149,7 @@ def _recorded(result, rec, **kw):
 
 def _write_json(result, path) -> None:
     if path:
-        result.to_json(path)
+        result.to_json(path, name="--json")
         print(f"wrote {path}")
 
 
@@ -271,10 +271,26 @@ def check_rrd(path: str) -> Path:
 
 
 def cmd_view(args) -> int:
-    p = check_rrd(args.file)
-    from viz.record import open_recording  # the viewer shipped with the installed rerun-sdk
+    """The native viewer, or with --web rerun's web viewer served on 127.0.0.1 until
+    Ctrl-C (exit 130) or SIGTERM (143), which stop it (main prints the one line)."""
+    import shlex
 
-    return open_recording(p, wait=True).returncode or 0
+    from viz.display import display_available  # no rerun import
+
+    p = check_rrd(args.file)
+    if args.port is not None and not args.web:
+        raise UsageError("view: --port is the web viewer's port; give it with --web")
+    if args.port is not None and not 1 <= args.port <= 65534:
+        raise UsageError(f"view: --port {args.port} must be in 1..65534 (the recording's server takes PORT+1)")
+    if not args.web and not display_available():
+        raise UsageError("view: no display for rerun's viewer (neither DISPLAY nor WAYLAND_DISPLAY is set); "
+                         f"serve it to a browser instead: neuroelbow view --web {shlex.quote(args.file)}")
+    from viz.record import open_recording, wait_viewer  # the viewer shipped with the installed rerun-sdk
+
+    proc = open_recording(p, web=args.web, port=args.port)
+    if args.web:
+        print(f"serving {args.file} in rerun's web viewer at {proc.url}; Ctrl-C to stop", flush=True)
+    return wait_viewer(proc)
 
 
 def cmd_demo(args) -> int:
@@ -417,8 +433,12 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--json", help="write the replay's results here")
     rep.set_defaults(func=cmd_replay)
 
-    view = sub.add_parser("view", help="open a saved .rrd recording in rerun's viewer")
+    view = sub.add_parser("view", help="open a saved .rrd recording in rerun's viewer (--web: in a browser)")
     view.add_argument("file", help="a recording written with --rrd")
+    view.add_argument("--web", action="store_true", help="serve it to a browser instead, on 127.0.0.1 (no display "
+                      "needed): prints the URL, serves until Ctrl-C")
+    view.add_argument("--port", type=integer, help="with --web: the web viewer's HTTP port, PORT+1 the recording's "
+                      "(default: free ports)")
     view.set_defaults(func=cmd_view)
 
     demo = sub.add_parser("demo", help="the main job: isometric Fig. 3 and a slow flexion, headless")

@@ -53,7 +53,7 @@ class IsometricProtocol:
         if self.discard_s < 0:
             raise bad_value("discard_s", self.discard_s, "must be >= 0")
         if self.discard_s >= self.duration_s:
-            raise bad_value("discard_s", self.discard_s, f"s must be less than duration_s ({self.duration_s:g} s)")
+            raise bad_value("discard_s", self.discard_s, f"s must be less than the duration ({self.duration_s:g} s)")
         if not 0 <= self.antagonist_excitation <= 100:
             raise bad_value("antagonist_excitation", self.antagonist_excitation, "must be in [0, 100]")
 

@@ -166,10 +166,14 @@ def _nums(name, v, **kw) -> list[float]:
     return [_num(name, x, **kw) for x in v]
 
 
+# inputs a result may lack (written before they existed), with the value they had
+OPTIONAL_INPUTS = {"field_omega0_deg_s": 1.0}
+
+
 def _require(inputs: dict, keys, scenario: str) -> None:
     if not isinstance(inputs, dict):
         raise ParameterError(f"{scenario} inputs must be a table of name = value")
-    missing = [k for k in keys if k not in inputs]
+    missing = [k for k in keys if k not in inputs and k not in OPTIONAL_INPUTS]
     if missing:
         raise ParameterError(f"{scenario} inputs lack {', '.join(missing)}", name=missing[0], value=None,
                              what="is missing")
@@ -179,7 +183,8 @@ def _require(inputs: dict, keys, scenario: str) -> None:
 
 
 ISOMETRIC_INPUTS = ("excitation", "target_mvc_pct", "trials", "duration_s", "discard_s", "seed")
-FLEX_COMMON = ("amplitude_deg", "start_deg", "field", "cocontraction_pct_mvc", "feedback", "trials", "seed")
+FLEX_COMMON = ("amplitude_deg", "start_deg", "field", "field_omega0_deg_s", "cocontraction_pct_mvc", "feedback",
+               "trials", "seed")
 FLEX_INPUTS = FLEX_COMMON + ("speed_deg_s", "resistance_nm")
 SWEEP_INPUTS = FLEX_COMMON + ("speeds_deg_s", "resistances_nm")
 
@@ -205,7 +210,8 @@ def validate_isometric_inputs(inputs: dict) -> dict:
 
 
 def _validate_flex_common(inputs: dict) -> dict:
-    out = dict(inputs)
+    out = {**OPTIONAL_INPUTS, **inputs}
+    out["field_omega0_deg_s"] = _num("field_omega0_deg_s", out["field_omega0_deg_s"], lo=0.0, lo_open=True)
     out["amplitude_deg"] = _num("amplitude_deg", inputs["amplitude_deg"], lo=0.0, lo_open=True)
     out["start_deg"] = _num("start_deg", inputs["start_deg"])
     if inputs["field"] not in FIELDS:
@@ -283,9 +289,9 @@ class _Result:
             raise ValueError(f"which={which!r} must be 'summary' or 'per_trial'")
         return pd.DataFrame(self.summary if which == "summary" else self.per_trial)
 
-    def to_json(self, path) -> Path:
-        """Write ``run`` as JSON (atomically; refuses NaN)."""
-        return write_json_atomic(path, self.run, name="json")
+    def to_json(self, path, *, name: str = "json") -> Path:
+        """Write ``run`` as JSON (atomically; refuses NaN).  name: how errors call the file."""
+        return write_json_atomic(path, self.run, name=name)
 
     def _record(self, path, *, scenario, trial, detail, spawn, plan=None, info=None, mvc=None):
         from viz.record import write_recording  # the viewer layer sits above the core
@@ -516,11 +522,16 @@ def _flex_out(inputs, plan, fld, ctl, results, per) -> dict:
 
 
 def _field_args(field, resistance_nm):
+    """(kind, level, omega0_deg_s) from a Field or a kind and a level."""
     if isinstance(field, Field):
         if resistance_nm is not None and resistance_nm != field.level:
             raise ParameterError("give the resistance either in Field(kind, level) or as resistance_nm, not both")
-        return field.kind, field.level
-    return field, (0.0 if resistance_nm is None else resistance_nm)
+        return field.kind, field.level, field.omega0_deg_s
+    return field, (0.0 if resistance_nm is None else resistance_nm), OPTIONAL_INPUTS["field_omega0_deg_s"]
+
+
+def _field(inputs: dict, level: float) -> Field:
+    return Field(inputs["field"], level, omega0_deg_s=inputs["field_omega0_deg_s"])
 
 
 def flexion(model: Model | None = None, *, speed_deg_s: float = 5.0, amplitude_deg: float = 40.0,
@@ -534,15 +545,16 @@ def flexion(model: Model | None = None, *, speed_deg_s: float = 5.0, amplitude_d
     draws the noise of trial j of every other condition (common random numbers).
     progress: True for a bar on stderr, or a callable(fraction)."""
     model = _model(model)
-    kind, level = _field_args(field, resistance_nm)
+    kind, level, omega0 = _field_args(field, resistance_nm)
     inputs = validate_flex_inputs({"amplitude_deg": amplitude_deg, "start_deg": start_deg, "field": kind,
+                                   "field_omega0_deg_s": omega0,
                                    "cocontraction_pct_mvc": cocontraction_pct_mvc, "feedback": feedback,
                                    "trials": trials, "seed": seed, "speed_deg_s": speed_deg_s,
                                    "resistance_nm": level})
     if not (isinstance(detail_trial, int) and -1 <= detail_trial < inputs["trials"]):
         raise bad_value("detail_trial", detail_trial, f"must be < {inputs['trials']} (the run's number of trials), or -1 for none")
     run_model = _controller_model(model, inputs["cocontraction_pct_mvc"], inputs["feedback"])
-    plan, fld = _plan(inputs, inputs["speed_deg_s"]), Field(inputs["field"], inputs["resistance_nm"])
+    plan, fld = _plan(inputs, inputs["speed_deg_s"]), _field(inputs, inputs["resistance_nm"])
     _check_condition(run_model, plan, fld, inputs["trials"])
     bar = _Progress(progress, plan.duration_s, f"flex {plan.speed_deg_s:g} deg/s")
     t0 = time.perf_counter()
@@ -559,7 +571,7 @@ def flexion(model: Model | None = None, *, speed_deg_s: float = 5.0, amplitude_d
 
 
 def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0.5, 1.0, 2.0, 4.0),
-          field: str = "constant", amplitude_deg: float = 40.0, start_deg: float = 40.0,
+          field: str | Field = "constant", amplitude_deg: float = 40.0, start_deg: float = 40.0,
           cocontraction_pct_mvc: float | None = None, feedback: bool | None = None, trials: int = 10,
           seed: int = 0, record=None, conditions=None, progress=None, log=None) -> SweepResult:
     """Slow flexion over speeds (deg/s) x resistances (field level), each condition
@@ -572,7 +584,14 @@ def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0
     progress: True for a bar on stderr, or a callable(fraction); log: a callable for
     one line per finished condition."""
     model = _model(model)
-    inputs = validate_sweep_inputs({"amplitude_deg": amplitude_deg, "start_deg": start_deg, "field": field,
+    if isinstance(field, Field):
+        if field.level:
+            raise ParameterError("a sweep's field levels are its resistances: give Field(kind) without a level")
+        kind, omega0 = field.kind, field.omega0_deg_s
+    else:
+        kind, omega0 = field, OPTIONAL_INPUTS["field_omega0_deg_s"]
+    inputs = validate_sweep_inputs({"amplitude_deg": amplitude_deg, "start_deg": start_deg, "field": kind,
+                                    "field_omega0_deg_s": omega0,
                                     "cocontraction_pct_mvc": cocontraction_pct_mvc, "feedback": feedback,
                                     "trials": trials, "seed": seed, "speeds_deg_s": list(speeds) if not
                                     isinstance(speeds, (int, float)) else speeds,
@@ -585,7 +604,7 @@ def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0
         if record not in conds:
             raise ParameterError(f"record={record!r} must be (speed, resistance) of one of the sweep's conditions")
     run_model = _controller_model(model, inputs["cocontraction_pct_mvc"], inputs["feedback"])
-    parts = {c: (_plan(inputs, c[0]), Field(inputs["field"], c[1])) for c in conds}
+    parts = {c: (_plan(inputs, c[0]), _field(inputs, c[1])) for c in conds}
     for c, (plan, fld) in parts.items():
         _check_condition(run_model, plan, fld, inputs["trials"])
     total = sum(p.duration_s for p, _ in parts.values())
@@ -740,7 +759,8 @@ def _replay_isometric(model, old):
 def _replay_flex(model, old):
     i = validate_flex_inputs(old["inputs"])
     return flexion(model, speed_deg_s=i["speed_deg_s"], amplitude_deg=i["amplitude_deg"], start_deg=i["start_deg"],
-                   field=i["field"], resistance_nm=i["resistance_nm"], cocontraction_pct_mvc=i["cocontraction_pct_mvc"],
+                   field=Field(i["field"], i["resistance_nm"], omega0_deg_s=i["field_omega0_deg_s"]),
+                   cocontraction_pct_mvc=i["cocontraction_pct_mvc"],
                    feedback=i["feedback"], trials=i["trials"], seed=i["seed"])
 
 
@@ -752,7 +772,8 @@ def _replay_sweep(model, old):
         if not isinstance(cs, list):
             raise ParameterError("conditions must be a list")
         conds = [(c["speed_deg_s"], c["resistance_nm"]) for c in cs]
-    return sweep(model, speeds=i["speeds_deg_s"], resistances=i["resistances_nm"], field=i["field"],
+    return sweep(model, speeds=i["speeds_deg_s"], resistances=i["resistances_nm"],
+                 field=Field(i["field"], 0.0, omega0_deg_s=i["field_omega0_deg_s"]),
                  amplitude_deg=i["amplitude_deg"], start_deg=i["start_deg"],
                  cocontraction_pct_mvc=i["cocontraction_pct_mvc"], feedback=i["feedback"], trials=i["trials"],
                  seed=i["seed"], conditions=conds)

@@ -22,9 +22,20 @@ FILES = {
     "noflexor.xml": None,  # the packaged MJCF with the flexor renamed (made below)
     "notrrd.rrd": "hello",
     "result.json": '{"scenario": "isometric"}',
+    "one.toml": "[pool]\nn_units = 1\n",
+    "sing.toml": "[muscle]\nsigma = 1e-9\nf_ecc = 10\n",
+    # made below: a read-only result, a device, a copy of the MJCF and broken variants of
+    # it, and recorded results with edited inputs
+    "keep.json": None, "arm.xml": None, "gear0.xml": None, "gearsign.xml": None, "slide.xml": None,
+    "range.xml": None, "run.json": None, "dur.json": None, "noseed.json": None, "exc500.json": None,
 }
+IS_ROOT = hasattr(os, "geteuid") and os.geteuid() == 0
 
 I = ["isometric", "--excitation", "5"]
+# a case whose error can only show after some of the run (the calibration's own runs):
+# its progress lines may precede the one error line; every other case is refused
+# before anything runs, so the error is all it prints
+MIDRUN = "midrun"
 CASES = [
     (["isometric"], "give exactly one of --excitation or --target-mvc"),
     (["isometric", "--excitation", "5", "--target-mvc", "5"], "give exactly one"),
@@ -40,10 +51,10 @@ CASES = [
     (I + ["--trials", "2.5"], "is not an integer"),
     (I + ["--duration", "0"], "must be > 0"),
     (I + ["--duration", "-1"], "must be > 0"),
-    (I + ["--discard", "3"], "must be less than --duration"),
+    (I + ["--discard", "3"], "must be less than the duration"),
     (I + ["--discard", "-0.5"], "must be >= 0"),
-    (I + ["--seed", "abc"], "not a non-negative integer"),
-    (I + ["--seed", "-3"], "must be a non-negative integer"),
+    (I + ["--seed", "abc"], "'abc' is not an integer"),
+    (I + ["--seed", "-3"], "must be an integer >= 0"),
     (I + ["--json", "nodir/out.json"], "does not exist"),
     (I + ["--plot", "nodir/fig.png"], "does not exist"),
     (I + ["--json", "."], "is a directory"),
@@ -62,7 +73,7 @@ CASES = [
     (["flex", "--start", "120", "--amplitude", "40"], "leaves the joint range"),
     (["flex", "--start", "-10"], "outside the joint range"),
     (["flex", "--speed", "20", "--amplitude", "15"], "at constant speed; at least 1 s is needed"),
-    (["flex", "--field", "spring"], "--field 'spring' is unknown; allowed: constant, viscous, none"),
+    (["flex", "--field", "spring"], "invalid choice: 'spring'"),
     (["flex", "--resistance", "-1"], "must be >= 0"),
     (["flex", "--cocontraction", "100"], "must be < 100"),
     (["flex", "--feedback", "maybe"], "must be on or off"),
@@ -79,21 +90,79 @@ CASES = [
     (["view", "."], "is not a file"),
     (["params", "--params", "unknown.toml"], "unknown parameter muscle.tau_ac"),
     (["frobnicate"], "invalid choice: 'frobnicate'"),
+    # outputs that would destroy data, refused before the run
+    (I + ["--json", "keep.json"], "is read-only; refusing to replace it"),
+    (I + ["--json", "r.json", "--plot", "r.json"], "are the same file"),
+    (I + ["--mjcf", "arm.xml", "--json", "arm.xml"], "refusing to overwrite an input"),
+    (["replay", "run.json", "--json", "run.json"], "refusing to overwrite an input"),
+    (I + ["--json", "/proc/out.json"], "cannot create a file in directory '/proc'"),
+    # impossible runs
+    (I + ["--duration", "3", "--discard", "2.9996"], "at least 2 must be kept"),
+    (I + ["--duration", "1e9"], "of memory"),
+    (I + ["--trials", "100000"], "of memory"),
+    (["flex", "--speed", "1e-6"], "of memory"),
+    (["isometric", "--target-mvc", "0.01"], "lies below the resting force"),
+    (["flex", "--resistance", "100"], "needs more flexor torque than the muscle delivers"),
+    (I + ["--mjcf", "gear0.xml"], "has gear 0"),
+    (I + ["--mjcf", "gearsign.xml"], "must be positive (it flexes)"),
+    (I + ["--mjcf", "slide.xml"], "it must be a hinge"),
+    (I + ["--mjcf", "range.xml"], "must lie within 0..180 deg"),
+    (["isometric", "--target-mvc", "5", "--params", "one.toml", "--trials", "2", "--duration", "1",
+      "--discard", "0.5"], "did not converge", MIDRUN),
+    (I + ["--params", "sing.toml"], "is outside the allowed range"),
+    (I + ["--spawn"], "needs a display"),
+    # replay validates what it replays like a new run
+    (["replay", "dur.json"], "of memory"),
+    (["replay", "noseed.json"], "lack seed"),
+    (["replay", "exc500.json"], "must be <= 100"),
 ]
+if IS_ROOT:  # mknod needs root: a device standing where an output should go
+    CASES.append((I + ["--json", "full"], "exists and is not a regular file"))
 
 
 def _workdir(tmp):
+    import json
+    import stat
+
+    import neuroelbow as ne
     from neuroelbow.plant import default_mjcf_path
 
+    xml = default_mjcf_path().read_text()
+    made = {
+        "noflexor.xml": xml.replace('name="flexor"', 'name="biceps"'),
+        "arm.xml": xml,
+        "gear0.xml": xml.replace('name="flexor" joint="elbow" gear="0.04"', 'name="flexor" joint="elbow" gear="0"'),
+        "gearsign.xml": xml.replace('name="flexor" joint="elbow" gear="0.04"',
+                                    'name="flexor" joint="elbow" gear="-0.04"'),
+        "slide.xml": xml.replace('type="hinge"', 'type="slide"'),
+        "range.xml": xml.replace('range="0 2.5307274"', 'range="0 4"'),
+        "keep.json": "{}\n",
+    }
+    for old, new in (("gear0.xml", 'gear="0"'), ("gearsign.xml", 'gear="-0.04"'), ("slide.xml", 'type="slide"'),
+                     ("range.xml", 'range="0 4"')):
+        assert new in made[old], old  # the packaged MJCF still has what these edits replace
+    run = ne.isometric(excitation=[5.0], trials=1, duration_s=0.05, discard_s=0.0).run
+    made["run.json"] = json.dumps(run)
+    for name, key, value in (("dur.json", "duration_s", 1e9), ("noseed.json", "seed", None),
+                             ("exc500.json", "excitation", [500.0])):
+        d = json.loads(made["run.json"])
+        if value is None:
+            del d["inputs"][key]
+        else:
+            d["inputs"][key] = value
+        made[name] = json.dumps(d)
     for name, text in FILES.items():
-        if text is None:
-            text = default_mjcf_path().read_text().replace('name="flexor"', 'name="biceps"')
-        (tmp / name).write_text(text)
+        (tmp / name).write_text(text if text is not None else made[name])
+    (tmp / "keep.json").chmod(0o444)
+    if IS_ROOT:
+        os.mknod(tmp / "full", 0o666 | stat.S_IFCHR, os.makedev(1, 7))  # a copy of /dev/full
     return tmp
 
 
 def run_case(args, cwd):
     env = dict(os.environ, RERUN_ANALYTICS="false")
+    for v in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):  # as on a server or in CI
+        env.pop(v, None)
     return subprocess.run([sys.executable, "-m", "neuroelbow.cli", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=300)
 
@@ -101,24 +170,36 @@ def run_case(args, cwd):
 @pytest.fixture(scope="module")
 def outcomes(tmp_path_factory):
     cwd = _workdir(tmp_path_factory.mktemp("errors"))
-    return [(args, needle, run_case(args, cwd)) for args, needle in CASES]
+    return run_all(cwd)
+
+
+def run_all(cwd):
+    """Every case, two at a time (each is a fresh process; none writes a file)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=2) as ex:
+        procs = list(ex.map(lambda c: run_case(c[0], cwd), CASES))
+    return [(c[0], c[1], len(c) > 2, p) for c, p in zip(CASES, procs)]
 
 
 def test_every_bad_input_is_one_clear_line_with_exit_2(outcomes):
-    for args, needle, p in outcomes:
-        msg = p.stderr.strip()
-        assert p.returncode == 2, (args, p.returncode, p.stderr[-500:])
-        assert "Traceback" not in p.stderr, args
-        assert len(msg.splitlines()) == 1, (args, msg)
-        assert msg.startswith("neuroelbow: error:"), (args, msg)
-        assert needle in msg, (args, msg)
+    bad = []
+    for args, needle, midrun, p in outcomes:
+        lines = p.stderr.strip().splitlines()
+        msg = lines[-1] if lines else ""
+        errors = [ln for ln in lines if ln.startswith("neuroelbow: error:")]
+        ok = (p.returncode == 2 and "Traceback" not in p.stderr and errors == [msg] and needle in msg
+              and (midrun or len(lines) == 1))
+        if not ok:
+            bad.append((args, needle, p.returncode, p.stderr[-400:]))
+    assert not bad, "\n".join(map(repr, bad))
 
 
 def table(outcomes) -> str:
     rows = ["| command | message (stderr, exit status 2) |", "|---|---|"]
-    for args, _, p in outcomes:
+    for args, _, _, p in outcomes:
         cmd = "neuroelbow " + " ".join(a if a and " " not in a else repr(a) for a in args)
-        msg = p.stderr.strip().removeprefix("neuroelbow: error: ")
+        msg = p.stderr.strip().splitlines()[-1].removeprefix("neuroelbow: error: ")
         rows.append(f"| `{cmd}` | {msg.replace('|', '/')} |")
     return "\n".join(rows)
 
@@ -134,7 +215,7 @@ if __name__ == "__main__":  # regenerate the README table
 
     with tempfile.TemporaryDirectory() as d:
         cwd = _workdir(Path(d))
-        res = [(a, n, run_case(a, cwd)) for a, n in CASES]
+        res = run_all(cwd)
     readme = ROOT / "README.md"
     text = readme.read_text()
     new = f"{START}\n{table(res)}\n{END}"

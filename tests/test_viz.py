@@ -362,11 +362,11 @@ def test_open_recording_runs_the_shipped_viewer(iso_rrd, monkeypatch):
             return 0
 
     monkeypatch.setattr(record.subprocess, "Popen", FakePopen)
+    monkeypatch.setenv("DISPLAY", ":0")  # the native viewer needs one (web=True: tests/test_view.py)
     record.open_recording(iso_rrd)
-    record.open_recording(iso_rrd, web=True)
     exe = record.rerun_executable()
     assert exe.is_file()
-    assert calls == [[str(exe), str(iso_rrd)], [str(exe), "--web-viewer", str(iso_rrd)]]
+    assert calls == [[str(exe), "--bind", "127.0.0.1", "--port", "0", str(iso_rrd)]]
 
 
 # --- cost -----------------------------------------------------------------------------------------
