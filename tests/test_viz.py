@@ -288,53 +288,98 @@ def test_spawn_streams_to_a_viewer(iso_run, plant, tmp_path, monkeypatch):
 
 # --- geometry -------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("deg", [0.0, 37.0, 90.0, 140.0])
-def test_forearm_end_matches_mujoco(plant, deg):
+def test_forearm_end_is_the_hinge_rotation(plant):
+    """record's kinematics (MuJoCo's) against plain geometry: the packaged forearm turns
+    about z through the origin, so at angle theta the hand_tip is R_z(theta) applied to
+    where it is at theta = 0, the forearm's quaternion is the rotation by theta about z,
+    and the upper arm does not move."""
     m = plant.model
-    d = mujoco.MjData(m)
-    d.qpos[0] = math.radians(deg)
-    mujoco.mj_forward(m, d)
-    tip = record.site_position(m, "hand_tip", math.radians(deg))[0]
-    np.testing.assert_allclose(tip, d.site("hand_tip").xpos, atol=1e-12)
-    poses = record.body_poses(m, math.radians(deg))
-    for body in ("upper_arm", "forearm"):
+    j, fa, ua, tip_site = m.joint("elbow"), m.body("forearm"), m.body("upper_arm"), m.site("hand_tip")
+    # the geometry the check relies on, read from the model: the elbow hinge is z through
+    # the origin, the bodies sit at the origin unrotated, hand_tip is on the forearm's +y axis
+    np.testing.assert_array_equal(j.axis, [0, 0, 1])
+    np.testing.assert_array_equal(j.pos, 0)
+    assert m.qpos0[j.qposadr[0]] == 0 and tip_site.bodyid[0] == fa.id and fa.parentid[0] == ua.id
+    for body in (ua, fa):
+        np.testing.assert_array_equal(body.pos, 0)
+        np.testing.assert_array_equal(body.quat, [1, 0, 0, 0])
+    length = float(tip_site.pos[1])
+    assert tip_site.pos[0] == tip_site.pos[2] == 0 and length > 0.3
+    th = np.radians([0.0, 37.0, 90.0, 140.0, 145.0, -20.0])
+    c, s = np.cos(th), np.sin(th)
+    rz = np.zeros((th.size, 3, 3))
+    rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = c, -s, s, c, 1.0
+
+    tip = record.site_position(m, "hand_tip", th)
+    assert tip.shape == (th.size, 3) and record.site_position(m, "hand_tip", th[1]).shape == (1, 3)
+    np.testing.assert_allclose(tip[0], [0.0, length, 0.0], atol=1e-12)
+    np.testing.assert_allclose(tip, rz @ tip[0], atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(tip, axis=1), length, atol=1e-12)
+
+    poses = record.body_poses(m, th)
+    p, q = poses["forearm"]
+    assert p.shape == (th.size, 3) and q.shape == (th.size, 4)
+    np.testing.assert_allclose(p, 0, atol=1e-12)
+    want = np.stack([0 * th, 0 * th, np.sin(th / 2), np.cos(th / 2)], axis=1)  # x y z w
+    np.testing.assert_allclose(np.abs(np.sum(q * want, axis=1)), 1.0, atol=1e-12)
+    for body in ("world", "upper_arm"):
         p, q = poses[body]
-        np.testing.assert_allclose(p[0], d.body(body).xpos, atol=1e-12)
-        mq = d.body(body).xquat
-        np.testing.assert_allclose(abs(np.dot(q[0], np.r_[mq[1:], mq[0]])), 1.0, atol=1e-12)
+        np.testing.assert_array_equal(p, np.zeros((th.size, 3)))
+        np.testing.assert_array_equal(q, np.tile([0.0, 0.0, 0.0, 1.0], (th.size, 1)))
 
 
-def _rotate(q_xyzw, v):
-    x, y, z, w = q_xyzw
-    u = np.array([x, y, z])
-    t = 2 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+def _row(v):
+    """One recorded value as an array: rows come back as [x, ...] or [[x, ...]]."""
+    return np.array(v[0] if isinstance(v[0], list) else v, float)
+
+
+def _mat(q_xyzw):
+    """Rotation matrix of a recorded quaternion (Rerun's x y z w)."""
+    q = np.asarray(q_xyzw, float)
+    out = np.empty(9)
+    mujoco.mju_quat2Mat(out, np.r_[q[3], q[:3]])
+    return out.reshape(3, 3)
 
 
 def test_recorded_forearm_matches_mujoco(flex_rrd, plant):
-    """The forearm as the recording draws it (its Transform3D at a frame applied to the
-    recorded hand_tip point) equals MuJoCo's hand_tip after mj_forward at the angle
-    recorded at that frame's time."""
+    """What the recording draws equals MuJoCo (mj_forward) at the angles recorded at each
+    3D frame's time: the upper arm's static Transform3D is the MJCF body's pose; the
+    forearm's Transform3D at every frame is MuJoCo's pose of the forearm in the upper
+    arm's frame; the recorded hand_tip point drawn through both is MuJoCo's site_xpos;
+    and the planned forearm runs from MuJoCo's elbow anchor to its hand_tip at the
+    planned angle."""
+    m = plant.model
+    ub, fb, site = m.body("upper_arm").id, m.body("forearm").id, m.site("hand_tip").id
     t3, trans = column(flex_rrd, "/world/upper_arm/forearm", "Transform3D:translation")
     _, quat = column(flex_rrd, "/world/upper_arm/forearm", "Transform3D:quaternion")
     ta, ang = column(flex_rrd, "/kinematics/angle_deg/measured", "Scalars:scalars")
+    tl, strips = column(flex_rrd, "/world/planned_forearm", "LineStrips3D:strips")
+    tp, planned = column(flex_rrd, "/kinematics/angle_deg/planned", "Scalars:scalars")
     tip_local = np.array(static_value(flex_rrd, "/world/upper_arm/forearm/hand_tip", "Points3D:positions")[0])
-    np.testing.assert_allclose(tip_local, plant.model.site("hand_tip").pos)
-    # the upper arm's (static) transform is the MJCF body's
-    np.testing.assert_allclose(static_value(flex_rrd, "/world/upper_arm", "Transform3D:translation")[0],
-                               plant.model.body("upper_arm").pos)
-    m = plant.model
-    d = mujoco.MjData(m)
-    k = np.searchsorted(ta, t3)
-    assert np.allclose(ta[k], t3)
+    np.testing.assert_allclose(tip_local, m.site("hand_tip").pos)
+    ua_p = np.array(static_value(flex_rrd, "/world/upper_arm", "Transform3D:translation")[0])
+    ua_r = _mat(static_value(flex_rrd, "/world/upper_arm", "Transform3D:quaternion")[0])
+    np.testing.assert_allclose(ua_p, m.body("upper_arm").pos)
+    np.testing.assert_allclose(ua_r, _mat(np.r_[m.body("upper_arm").quat[1:], m.body("upper_arm").quat[0]]),
+                               atol=1e-7)
+    k, kp = np.searchsorted(ta, t3), np.searchsorted(tp, tl)
+    assert np.allclose(ta[k], t3) and np.allclose(tp[kp], tl) and len(t3) > 100
     angles = np.radians(np.array([ang[i][0] for i in k]))
-    assert np.ptp(angles) > math.radians(10)  # the arm moved
-    for f in np.linspace(0, len(t3) - 1, 7).astype(int):
+    planned = np.radians(np.array([planned[i][0] for i in kp]))
+    assert np.ptp(angles) > math.radians(10) and np.ptp(planned) > math.radians(10)  # the arm moved
+    d = mujoco.MjData(m)
+    for f in range(len(t3)):  # every 3D frame
         d.qpos[0] = angles[f]
         mujoco.mj_forward(m, d)
-        drawn = np.array(trans[f][0] if isinstance(trans[f][0], list) else trans[f]) + _rotate(
-            np.array(quat[f][0] if isinstance(quat[f][0], list) else quat[f]), tip_local)
-        np.testing.assert_allclose(drawn, d.site("hand_tip").xpos, atol=1e-6)  # float32 storage
+        ru, rf = d.xmat[ub].reshape(3, 3), d.xmat[fb].reshape(3, 3)
+        p, r = _row(trans[f]), _mat(_row(quat[f]))
+        np.testing.assert_allclose(p, ru.T @ (d.xpos[fb] - d.xpos[ub]), atol=1e-6)  # float32 storage
+        np.testing.assert_allclose(r, ru.T @ rf, atol=1e-6)
+        np.testing.assert_allclose(ua_p + ua_r @ (p + r @ tip_local), d.site_xpos[site], atol=1e-6)
+    for f in range(len(tl)):
+        d.qpos[0] = planned[f]
+        mujoco.mj_forward(m, d)
+        np.testing.assert_allclose(np.array(strips[f][0]), [d.xanchor[0], d.site_xpos[site]], atol=1e-6)
 
 
 # --- opening recordings -------------------------------------------------------------------------

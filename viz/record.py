@@ -46,6 +46,7 @@ import subprocess
 import sys
 import uuid
 from pathlib import Path
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
@@ -104,24 +105,48 @@ class RecordingNotFoundError(FileNotFoundError):
     """The .rrd file does not exist or is not a readable Rerun recording."""
 
 
-# --- rigid-body helpers (numpy, quaternions w x y z as MuJoCo keeps them) ----------------
+# --- rigid-body helpers (MuJoCo's forward kinematics; quaternions w x y z as MuJoCo keeps them) ---
 
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of quaternions (..., 4) w x y z."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+class _Kinematics(NamedTuple):
+    """MuJoCo's forward kinematics at N elbow angles: world poses of every body and
+    world positions of every site."""
+    xpos: np.ndarray  # (N, nbody, 3) m
+    xquat: np.ndarray  # (N, nbody, 4) w x y z
+    xmat: np.ndarray  # (N, nbody, 3, 3), body frame -> world
+    site_xpos: np.ndarray  # (N, nsite, 3) m
 
 
-def _qrot(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors v (..., 3) by unit quaternions q (..., 4) w x y z."""
-    w = q[..., :1]
-    u = q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+def _kinematics(model, angle_rad) -> _Kinematics:
+    """``mujoco.mj_kinematics`` on a fresh MjData of model at each elbow angle angle_rad
+    (rad, shape (N,) or scalar): qpos = qpos0 with the joint 'elbow' at the angle."""
+    th = np.atleast_1d(np.asarray(angle_rad, float))
+    n = th.size
+    d = mujoco.MjData(model)
+    d.qpos[:] = model.qpos0
+    qpos, adr = d.qpos, int(model.joint("elbow").qposadr[0])
+    xpos, xquat, xmat, site_xpos = d.xpos, d.xquat, d.xmat, d.site_xpos  # views on d, updated in place
+    out = _Kinematics(np.empty((n, model.nbody, 3)), np.empty((n, model.nbody, 4)),
+                      np.empty((n, model.nbody, 9)), np.empty((n, model.nsite, 3)))
+    for i, a in enumerate(th):
+        qpos[adr] = a
+        mujoco.mj_kinematics(model, d)
+        out.xpos[i], out.xquat[i], out.xmat[i], out.site_xpos[i] = xpos, xquat, xmat, site_xpos
+    return out._replace(xmat=out.xmat.reshape(n, model.nbody, 3, 3))
+
+
+def _relative_pose(k: _Kinematics, body: int, frame: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pose of body in body frame's frame at each of k's angles: translation (N, 3) m and
+    rotation matrix (N, 3, 3) (body frame -> frame's frame)."""
+    rt = np.swapaxes(k.xmat[:, frame], 1, 2)
+    return np.einsum("nij,nj->ni", rt, k.xpos[:, body] - k.xpos[:, frame]), rt @ k.xmat[:, body]
+
+
+def _mat2quat(mat: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) -> quaternions (N, 4) w x y z (``mju_mat2Quat``)."""
+    out = np.empty((mat.shape[0], 4))
+    for i, m in enumerate(mat.reshape(-1, 9)):
+        mujoco.mju_mat2Quat(out[i], m)
+    return out
 
 
 def _xyzw(q: np.ndarray) -> np.ndarray:
@@ -141,57 +166,25 @@ def _body_paths(model) -> dict[int, str]:
     return paths
 
 
-def _local_poses(model, angle_rad) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """Each body's pose in its parent's frame at joint angles angle_rad (N,): translation
-    (N, 3) m and quaternion (N, 4) w x y z, as mj_kinematics composes them (body pos/quat,
-    then each hinge's rotation about its axis through its anchor)."""
-    th = np.atleast_1d(np.asarray(angle_rad, float))
-    n = th.size
-    out = {}
-    for b in range(1, model.nbody):
-        pos = np.broadcast_to(model.body_pos[b], (n, 3)).copy()
-        quat = np.broadcast_to(model.body_quat[b], (n, 4)).copy()
-        for j in range(int(model.body_jntadr[b]), int(model.body_jntadr[b] + model.body_jntnum[b])):
-            if int(model.jnt_type[j]) != int(mujoco.mjtJoint.mjJNT_HINGE):
-                raise NotImplementedError(f"joint {model.joint(j).name!r} is not a hinge; only hinges are drawn")
-            anchor = pos + _qrot(quat, np.broadcast_to(model.jnt_pos[j], (n, 3)))
-            half = 0.5 * (th - model.qpos0[model.jnt_qposadr[j]])
-            axis = np.asarray(model.jnt_axis[j], float)
-            qj = np.concatenate([np.cos(half)[:, None], np.sin(half)[:, None] * axis], axis=1)
-            quat = _qmul(quat, qj)
-            pos = anchor - _qrot(quat, np.broadcast_to(model.jnt_pos[j], (n, 3)))
-        out[b] = (pos, quat)
-    return out
-
-
 def body_poses(model, angle_rad) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """World pose of every body at elbow angles angle_rad (rad, shape (N,) or scalar):
-    {body name: (translation (N, 3) in m, quaternion (N, 4) x y z w)}.  Computed from
-    the model's body/joint data the way the recording draws it (not by MuJoCo)."""
-    local = _local_poses(model, angle_rad)
-    n = next(iter(local.values()))[0].shape[0] if local else 1
-    world = {0: (np.zeros((n, 3)), np.tile([1.0, 0, 0, 0], (n, 1)))}
-    for b in range(1, model.nbody):
-        pp, pq = world[int(model.body_parentid[b])]
-        lp, lq = local[b]
-        world[b] = (pp + _qrot(pq, lp), _qmul(pq, lq))
-    return {_body_name(model, b): (p, _xyzw(q)) for b, (p, q) in world.items()}
+    {body name: (translation (N, 3) in m, quaternion (N, 4) x y z w)}, MuJoCo's xpos
+    and xquat after ``mj_kinematics``."""
+    k = _kinematics(model, angle_rad)
+    return {_body_name(model, b): (k.xpos[:, b], _xyzw(k.xquat[:, b])) for b in range(model.nbody)}
 
 
 def site_position(model, site: str, angle_rad) -> np.ndarray:
     """World position (N, 3) in m of a site (e.g. the forearm's end, ``hand_tip``) at
-    elbow angles angle_rad, from :func:`body_poses`."""
-    s = model.site(site)
-    p, q = body_poses(model, angle_rad)[_body_name(model, int(s.bodyid[0]))]
-    qw = np.concatenate([q[:, 3:], q[:, :3]], axis=1)
-    return p + _qrot(qw, np.broadcast_to(s.pos, p.shape))
+    elbow angles angle_rad: MuJoCo's site_xpos after ``mj_kinematics``."""
+    return _kinematics(model, angle_rad).site_xpos[:, model.site(site).id]
 
 
 def _geom_axis(model, g: int) -> tuple[np.ndarray, np.ndarray]:
     """Endpoints (in its body's frame) of a capsule's or cylinder's axis."""
-    h = float(model.geom_size[g, 1])
     c = np.asarray(model.geom_pos[g], float)
-    d = _qrot(np.asarray(model.geom_quat[g], float), np.array([0.0, 0.0, h]))
+    d = np.empty(3)
+    mujoco.mju_rotVecQuat(d, np.array([0.0, 0.0, float(model.geom_size[g, 1])]), model.geom_quat[g])
     return c - d, c + d
 
 
@@ -236,18 +229,10 @@ def muscle_attachments(model, moment_arms_m: tuple[float, float]) -> dict[str, t
     n_f /= np.linalg.norm(n_f)
     r_fa = float(model.geom_size[fa, 0])
     # the same directions in the upper arm's frame (reference pose, qpos = qpos0)
-    poses = _local_poses(model, model.qpos0[j.qposadr[0]])
-    fb = model.body("forearm").id
-    ub = model.body("upper_arm").id
-    # forearm frame -> upper arm frame (the forearm's parent chain up to the upper arm)
-    p, q = np.zeros(3), np.array([1.0, 0, 0, 0])
-    b = fb
-    while b != ub and b != 0:
-        lp, lq = poses[b]
-        p, q = lp[0] + _qrot(lq[0], p), _qmul(lq[0], q)
-        b = int(model.body_parentid[b])
-    anchor_u = p + _qrot(q, anchor)
-    n_u = _qrot(q, n_f)
+    k = _kinematics(model, model.qpos0[j.qposadr[0]])
+    p, rot = _relative_pose(k, model.body("forearm").id, model.body("upper_arm").id)  # forearm -> upper arm
+    anchor_u = p[0] + rot[0] @ anchor
+    n_u = rot[0] @ n_f
     u0, u1 = _geom_axis(model, ua)
     elbow_end, shoulder_end = (u0, u1) if np.linalg.norm(u0 - anchor_u) <= np.linalg.norm(u1 - anchor_u) else (u1, u0)
     # just outside the capsules (their radius + the thickest line), so the lines show
@@ -261,11 +246,9 @@ def muscle_attachments(model, moment_arms_m: tuple[float, float]) -> dict[str, t
     }
 
 
-def _transform_points(pose, pts: np.ndarray) -> np.ndarray:
-    """Apply world poses (translation (N, 3), quaternion x y z w (N, 4)) to local points (3,)."""
-    p, q = pose
-    qw = np.concatenate([q[:, 3:], q[:, :3]], axis=1)
-    return p + _qrot(qw, np.broadcast_to(pts, p.shape))
+def _transform_points(k: _Kinematics, body: int, pts) -> np.ndarray:
+    """A point (3,) in body's frame, in the world at each of k's angles: (N, 3) m."""
+    return k.xpos[:, body] + k.xmat[:, body] @ np.asarray(pts, float)
 
 
 # --- logging ------------------------------------------------------------------------------
@@ -378,24 +361,25 @@ def _log_world(rec, model, angle: np.ndarray, forces: np.ndarray, frames: np.nda
         rec.log(path, rr.Points3D([model.site_pos[s]], radii=[float(model.site_size[s, 0])],
                                   colors=[(40, 40, 40)], labels=[name], show_labels=False), static=True, strict=True)
     t = _times(frames, dt)
-    local = _local_poses(model, angle[frames])
-    for b in range(1, model.nbody):
-        p, q = local[b]
+    k = _kinematics(model, angle[frames])
+    for b in range(1, model.nbody):  # a body's entity is its parent's child: its pose in the parent's frame
         moving = model.body_jntnum[b] > 0
+        p, rot = _relative_pose(k, b, int(model.body_parentid[b]))
+        q = _xyzw(_mat2quat(rot if moving else rot[:1]))
         if moving:
-            rec.send_columns(paths[b], indexes=[t],
-                             columns=rr.Transform3D.columns(translation=p, quaternion=_xyzw(q)), strict=True)
-        else:
-            rec.log(paths[b], rr.Transform3D(translation=p[0], quaternion=rr.Quaternion(xyzw=_xyzw(q[0]))),
+            rec.send_columns(paths[b], indexes=[t], columns=rr.Transform3D.columns(translation=p, quaternion=q),
+                             strict=True)
+        else:  # no joint: fixed in its parent
+            rec.log(paths[b], rr.Transform3D(translation=p[0], quaternion=rr.Quaternion(xyzw=q[0])),
                     static=True, strict=True)
-    world = body_poses(model, angle[frames])
+    ub, fb = model.body("upper_arm").id, model.body("forearm").id
     att = muscle_attachments(model, moment_arms)
     f = forces[:, frames]  # (2, F)
     flo, fhi = float(f.min()), float(f.max())
     span = max(fhi - flo, 1e-9)
     for m, name in enumerate(MUSCLES):
-        o = _transform_points(world["upper_arm"], att[name][0])
-        i = _transform_points(world["forearm"], att[name][1])
+        o = _transform_points(k, ub, att[name][0])
+        i = _transform_points(k, fb, att[name][1])
         x = np.clip((f[m] - flo) / span, 0.0, 1.0)[:, None]
         col = np.rint(_LOW + x * (_HIGH - _LOW)).astype(np.uint8)
         rad = (_R_MIN_M + x[:, 0] * (_R_MAX_M - _R_MIN_M)).astype(np.float32)
@@ -405,8 +389,9 @@ def _log_world(rec, model, angle: np.ndarray, forces: np.ndarray, frames: np.nda
             strips=np.stack([o, i], axis=1), colors=col, radii=rad), strict=True)
     if planned_angle is not None:
         j = model.joint("elbow")
-        elbow = _transform_points(body_poses(model, planned_angle[frames])["forearm"], np.asarray(j.pos, float))
-        tip = site_position(model, "hand_tip", planned_angle[frames])
+        kp = _kinematics(model, planned_angle[frames])
+        elbow = _transform_points(kp, fb, j.pos)
+        tip = kp.site_xpos[:, model.site("hand_tip").id]
         path = "world/planned_forearm"
         rec.log(path, rr.LineStrips3D.from_fields(colors=[(90, 90, 90)], radii=[0.002], labels=["plan"],
                                                   show_labels=False), static=True, strict=True)
@@ -417,17 +402,16 @@ def _log_world(rec, model, angle: np.ndarray, forces: np.ndarray, frames: np.nda
 def _camera(model, angle: np.ndarray):
     """(look target, eye position) in m: above the arm's working area (the bodies' geoms
     and sites over the trial's range of angles), slightly tilted toward -y."""
-    th = np.array([angle.min(), angle.max()])
-    poses = body_poses(model, th)
+    k = _kinematics(model, [angle.min(), angle.max()])
     pts = [np.zeros((2, 3))]
     for g in range(model.ngeom):
-        body = _body_name(model, int(model.geom_bodyid[g]))
+        body = int(model.geom_bodyid[g])
         if int(model.geom_type[g]) in (int(mujoco.mjtGeom.mjGEOM_CAPSULE), int(mujoco.mjtGeom.mjGEOM_CYLINDER)):
             ends = _geom_axis(model, g)
         else:
             ends = (np.asarray(model.geom_pos[g], float),)
         for e in ends:
-            pts.append(_transform_points(poses[body], e))
+            pts.append(_transform_points(k, body, e))
     pts = np.concatenate(pts)
     pad = float(model.geom_size[:, 0].max()) if model.ngeom else 0.0  # the thickest radius
     lo, hi = pts.min(axis=0) - pad, pts.max(axis=0) + pad
