@@ -107,8 +107,7 @@ def run_bench(log=print, repeat: int = 5, cold: bool = True) -> dict:
 
     def muscles():
         st, (rte, fmax, kse), mp = engine.build_state(params, keys, e, lm)
-        K.run_muscles(nsteps, plant.dt, e, lm, rte, fmax, kse, keys, mp, st.g, st.l, st.n, st.tn,
-                      st.c, st.out_f, st.out_q, st.out_s, fh)
+        K.run_muscles(nsteps, plant.dt, e, lm, K.MuscleIn(rte=rte, fmax=fmax, kse=kse, keys=keys, mp=mp), st, fh)
 
     muscles()
     t_mus = _best(muscles, repeat)

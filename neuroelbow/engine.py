@@ -77,7 +77,7 @@ def estimate_run_bytes(trials: int, nsteps: int, n_units: int, *, detail: bool =
     """Peak bytes of a run of trials x nsteps: the recorded channels (NCHANNEL float64
     per trial-step, plus 30 % for the measures' temporary copies), the per-trial
     MjData and unit state, the one trial's per-unit detail if kept, and the
-    movement plan (4 rows plus the plan's own temporaries, ~12 float64 per step)."""
+    movement plan (3 arrays plus the plan's own temporaries, ~12 float64 per step)."""
     b = 1.3 * trials * nsteps * K.NCHANNEL * 8 + trials * _PER_TRIAL_BYTES
     if detail:
         b += nsteps * 2 * n_units * (8 + 8 + 1)
@@ -110,18 +110,8 @@ def trial_keys(seed: int, stream, trials, n_muscles: int, n_units: int) -> np.nd
     return keys
 
 
-@dataclass
-class State:
-    """Per-unit state, each (T, M, U): gamma (mol/l), lce (m), nfr, t_next (s), counter."""
-
-    g: np.ndarray
-    l: np.ndarray
-    n: np.ndarray
-    tn: np.ndarray
-    c: np.ndarray
-    out_f: np.ndarray
-    out_q: np.ndarray
-    out_s: np.ndarray
+# per-unit state, each (T, M, U): the group kernels.simulate updates in place
+State = K.UnitState
 
 
 def build_state(params: ModelParams, keys: np.ndarray, e_init: np.ndarray, lmtc: np.ndarray):
@@ -129,7 +119,8 @@ def build_state(params: ModelParams, keys: np.ndarray, e_init: np.ndarray, lmtc:
     musculotendon lengths lmtc (T, M): gamma at c nFR, nFR at its noise-free mean
     FR/FR_max/2, lce where F_se = q Fmax F_isom (CE velocity zero).  Recruited units'
     first discharge falls at a uniformly random phase of their first ISI.
-    Returns (State, (rte, fmax, kse), mp)."""
+    Returns (State, (rte, fmax, kse), mp): the state and, unpacked, the muscles'
+    constants (kernels.MuscleIn less the keys)."""
     T, M, U = keys.shape
     rte, fmax, kse = K.unit_constants(params, M)
     mp = K.pack_params(params)
@@ -154,13 +145,10 @@ def build_state(params: ModelParams, keys: np.ndarray, e_init: np.ndarray, lmtc:
 
 @dataclass
 class MovementInputs:
-    """What the movement controller needs (built by :mod:`neuroelbow.movement`)."""
+    """What a moving run needs (built by :mod:`neuroelbow.movement`): the controller
+    and field as the compiled loop takes them, and the initial state."""
 
-    plan: np.ndarray  # (4, nsteps): angle (rad), speed (rad/s), feed-forward torque (N m), 0
-    ctl: np.ndarray  # controller constants, see movement.py
-    inv_table: np.ndarray  # (NL, NF) excitation at (length, force)
-    inv_grid: np.ndarray  # (l0, dl, df)
-    field: np.ndarray  # (kind, level, omega0)
+    control: K.ControlIn  # kind, plan, constants, inverse table, field (see kernels.ControlIn)
     theta0_rad: float
     e_init: np.ndarray  # (2,) excitations at t = 0
 
@@ -206,73 +194,66 @@ def run(params: ModelParams, plant: Plant, keys: np.ndarray, nsteps: int, *,
     theta_ref = math.radians(params.plant.theta_ref_deg)
     lref = params.muscle.l_mtc_ref_m
     if isometric:
-        e0 = np.ascontiguousarray(np.broadcast_to(np.asarray(excitation, float), (T, 2)))
+        e0 = np.broadcast_to(np.asarray(excitation, float), (T, 2))
         theta0 = math.radians(params.plant.hold_angle_deg)
         e_init = e0
-        ctrl_kind = K.CTRL_CONSTANT
-        plan = np.zeros((4, 1))
-        ctl = np.zeros(6)
-        inv_table = np.zeros((2, 2))
-        inv_grid = np.ones(3)
-        fld = np.array([K.FIELD_NONE, 0.0, 1.0])
+        control = K.ControlIn(K.CTRL_CONSTANT, e0=e0)
     else:
-        e0 = np.zeros((T, 2))
         theta0 = movement.theta0_rad
         e_init = np.broadcast_to(movement.e_init, (T, 2))
-        ctrl_kind = K.CTRL_MOVEMENT
-        plan, ctl, inv_table, inv_grid, fld = (movement.plan, movement.ctl, movement.inv_table,
-                                               movement.inv_grid, movement.field)
-        if plan.shape[1] < nsteps:
+        control = movement.control
+        if min(control.plan_angle.size, control.plan_speed.size, control.plan_torque.size) < nsteps:
             raise ValueError("the movement plan is shorter than the run")
+    control = K.conform(control)
     lmtc0 = np.array([lref - r_f * (theta0 - theta_ref), lref + r_e * (theta0 - theta_ref)])
     st, (rte, fmax, kse), mp = build_state(params, keys, e_init, np.broadcast_to(lmtc0, (T, 2)))
+    muscles = K.conform(K.MuscleIn(rte=rte, fmax=fmax, kse=kse, keys=keys, mp=mp))
     trials = plant.make_trials(T, isometric=isometric, theta0_rad=theta0)
-    hist = np.zeros((T, K.NCHANNEL, nsteps))
-    U = keys.shape[2]
-    if 0 <= detail_trial < T:
-        det = (np.zeros((nsteps, 2, U)), np.zeros((nsteps, 2, U)), np.zeros((nsteps, 2, U), np.uint8))
-    else:
-        det = (np.zeros((0, 2, U)), np.zeros((0, 2, U)), np.zeros((0, 2, U), np.uint8))
-        detail_trial = -1
-    err = np.zeros((T, 3))
     lo, hi = plant.range_rad
     margin = math.radians(5.0)  # the soft joint limit may be pressed a little; beyond this is a fault
-    ndelay = int(ctl[4]) + 1
-    buf_th = np.full((T, ndelay), theta0)
-    buf_om = np.zeros((T, ndelay))
-    args_mid = (mj_step_address(), plant.model._address, trials.addrs,
-                plant.sensor_offsets(), r_f, r_e, theta_ref, lref, lo - margin, hi + margin, e0,
-                ctrl_kind, np.ascontiguousarray(plan), np.ascontiguousarray(ctl, dtype=float),
-                np.ascontiguousarray(inv_table), np.ascontiguousarray(inv_grid, dtype=float),
-                np.ascontiguousarray(fld, dtype=float), rte, fmax, kse, keys, mp,
-                st.g, st.l, st.n, st.tn, st.c, st.out_f, st.out_q, st.out_s,
-                buf_th, buf_om, hist, detail_trial, det[0], det[1], det[2], err)
+    s_angle, s_velocity, s_torque = (int(a) for a in plant.sensor_offsets())
+    plant_in = K.conform(K.PlantIn(
+        mj_step=mj_step_address(), model=plant.model._address, addrs=trials.addrs,
+        s_angle=s_angle, s_velocity=s_velocity, s_torque=s_torque, r_flex=r_f, r_ext=r_e,
+        theta_ref=theta_ref, lmtc_ref=lref, q_lo=lo - margin, q_hi=hi + margin))
+    U = keys.shape[2]
+    if not 0 <= detail_trial < T:
+        detail_trial = -1
+    ndet = nsteps if detail_trial >= 0 else 0
+    ndelay = control.delay_steps + 1
+    out = K.Outputs(hist=np.zeros((T, K.NCHANNEL, nsteps)), err=np.zeros((T, K.NERR)),
+                    det_trial=detail_trial, det_f=np.zeros((ndet, 2, U)), det_q=np.zeros((ndet, 2, U)),
+                    det_s=np.zeros((ndet, 2, U), np.uint8),
+                    buf_angle=np.full((T, ndelay), theta0), buf_speed=np.zeros((T, ndelay)))
+    hist, err = out.hist, out.err
     for k0 in range(0, int(nsteps), int(chunk_steps)):
         k1 = min(int(nsteps), k0 + int(chunk_steps))
-        K.simulate(k0, k1, plant.dt, *args_mid)
-        _check_warnings(trials.datas, k0, k1, plant.dt, skip=err[:, 0] != K.ERR_NONE)
+        K.simulate(k0, k1, plant.dt, plant_in, muscles, st, control, out)
+        _check_warnings(trials.datas, k0, k1, plant.dt, skip=err[:, K.E_CODE] != K.ERR_NONE)
         if progress is not None:
             progress(k1 / nsteps)
-    bad = np.flatnonzero(err[:, 0] != K.ERR_NONE)
+    bad = np.flatnonzero(err[:, K.E_CODE] != K.ERR_NONE)
     if bad.size:
         i = bad[0]
-        k = int(err[i, 1])
-        code = err[i, 0]
+        k = int(err[i, K.E_STEP])
+        code = err[i, K.E_CODE]
+        value = err[i, K.E_VALUE]
         if code == K.ERR_NONFINITE:
-            what = "a non-finite state (force + angle + speed = %r)" % err[i, 2]
+            what = "a non-finite state (force + angle + speed = %r)" % value
         elif code == K.ERR_RESET:
             what = ("MuJoCo resetting the joint from %.2f deg (a bad acceleration: the step was not "
-                    "integrated)" % math.degrees(err[i, 2]))
+                    "integrated)" % math.degrees(value))
         else:
             what = ("the joint leaving its range (angle %.2f deg, range %.1f..%.1f deg)"
-                    % (math.degrees(err[i, 2]), math.degrees(lo), math.degrees(hi)))
+                    % (math.degrees(value), math.degrees(lo), math.degrees(hi)))
         raise SimulationError(
             f"trial {i} stopped at t = {k * plant.dt:.3f} s with {what}; flexor force "
             f"{hist[i, K.CH_F_FLEX, k]:.4g} N, extensor force {hist[i, K.CH_F_EXT, k]:.4g} N "
             f"({bad.size} of {T} trials failed)")
     detail = None
     if detail_trial >= 0:
-        detail = {"trial": detail_trial, "unit_force_n": det[0], "active_state": det[1], "spikes": det[2]}
+        detail = {"trial": detail_trial, "unit_force_n": out.det_f, "active_state": out.det_q,
+                  "spikes": out.det_s}
     return RunResult(hist=hist, dt=plant.dt, detail=detail, keys=keys)
 
 

@@ -12,7 +12,40 @@ come from ``numpy.random.SeedSequence`` (see :mod:`neuroelbow.engine`).
 
 The fused loop :func:`simulate` advances the muscles and calls MuJoCo's own
 ``mj_step`` (through its C address) for every trial, in parallel over trials, with
-no Python inside the 1 ms step loop.
+no Python inside the 1 ms step loop.  Its inputs travel grouped by meaning, as
+named tuples (``typing.NamedTuple``; numba types one of arrays and scalars as a
+struct, so compiled code reads its fields by name at no cost, and a call costs
+what the 41 flat arguments did, ~0.1 ms of parallel launch per chunk)::
+
+    simulate(k0, k1, dt, plant: PlantIn, muscles: MuscleIn, state: UnitState,
+             control: ControlIn, out: Outputs)
+
+``PlantIn`` where MuJoCo and each trial's MjData live, and the joint's geometry;
+``MuscleIn`` the per-unit and scalar muscle constants; ``UnitState`` the units'
+state (updated in place); ``ControlIn`` the controller and the resistive field;
+``Outputs`` what the loop writes besides the units (record, errors, the
+controller's delay lines).  :func:`conform` casts each scalar field of an input
+group to its annotated type, so every caller compiles (and caches) one
+specialisation.  One rule in parallel kernels: bind every array the prange body
+*writes* to a local before the prange (``hist = out.hist``), or write it inside a
+called, non-inlined @jit function; numba silently drops writes made through a
+named tuple's field inside a parallel loop (numba#5872, numba#7135).
+
+Adding a resistive-field type: a ``FIELD_*`` code here, listed in FIELD_KINDS,
+and its torque in :func:`field_torque` (the kernel branch); in
+:mod:`neuroelbow.movement`, its name in ``FIELDS`` and the same torque in
+``Field.torque`` (the plan's feed-forward compensates it).  A field needing a
+constant besides level and omega0 adds a ``ControlIn`` field (with a default)
+here and sets it in ``movement.build_inputs``.
+
+Adding a control law: a ``CTRL_*`` code, listed in CTRL_KINDS; its constants as
+``ControlIn`` fields *with defaults* (so other controllers, and the isometric
+runs, need not name them); its branch in :func:`simulate` (``elif control.kind ==
+CTRL_X:``, which sets the excitations ``e``).  Then the module that plans it (as
+:mod:`neuroelbow.movement` does for CTRL_MOVEMENT) builds ``ControlIn(kind=CTRL_X,
+...)`` into ``engine.MovementInputs.control``.  :func:`neuroelbow.engine.run` passes
+the controller through without reading its fields (only ``delay_steps``, to size
+the delay lines).
 """
 
 from __future__ import annotations
@@ -21,6 +54,8 @@ import functools
 import math
 import os
 import threading
+import typing
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -77,9 +112,12 @@ CHANNELS = ("flexor_force_n", "extensor_force_n", "flexor_excitation", "extensor
 # --- controller kinds and field kinds ---------------------------------------------------
 CTRL_CONSTANT, CTRL_MOVEMENT = 0, 1
 FIELD_NONE, FIELD_CONSTANT, FIELD_VISCOUS = 0, 1, 2
+CTRL_KINDS = (CTRL_CONSTANT, CTRL_MOVEMENT)  # those simulate() has a branch for
+FIELD_KINDS = (FIELD_NONE, FIELD_CONSTANT, FIELD_VISCOUS)  # those field_torque() has
 
-# --- error codes reported by simulate() -------------------------------------------------
+# --- error codes reported by simulate(), and the columns of its error table -------------
 ERR_NONE, ERR_NONFINITE, ERR_RANGE, ERR_RESET = 0, 1, 2, 3
+E_CODE, E_STEP, E_VALUE, NERR = range(4)  # err[i]: code, step it happened at, offending value
 
 
 def pack_params(params: ModelParams) -> np.ndarray:
@@ -102,6 +140,128 @@ def unit_constants(params: ModelParams, n_muscles: int = 2):
     kse = tendon_stiffness(fmax, params.muscle)
     tile = lambda a: np.ascontiguousarray(np.broadcast_to(a, (n_muscles, a.size)))
     return tile(rte), tile(fmax), tile(kse)
+
+
+# ========================================================================================
+# The compiled loop's inputs, grouped by meaning (see the module docstring)
+# ========================================================================================
+class PlantIn(NamedTuple):
+    """The plant as simulate() sees it (built by engine.run from a plant.Plant)."""
+
+    mj_step: int  # address of MuJoCo's mj_step (plant.mj_step_address())
+    model: int  # address of the mjModel
+    addrs: np.ndarray  # (T, NADDR) int64: each trial's MjData and its buffers, columns A_*
+    s_angle: int  # sensordata offsets of the joint angle (rad),
+    s_velocity: int  # its velocity (rad/s)
+    s_torque: int  # and the joint torque (N m)
+    r_flex: float  # flexor moment arm (m)
+    r_ext: float  # extensor moment arm (m)
+    theta_ref: float  # joint angle (rad) at which both l_mtc = lmtc_ref
+    lmtc_ref: float  # musculotendon length (m) at theta_ref
+    q_lo: float  # range guard (rad): a trial whose angle leaves [q_lo, q_hi] is stopped
+    q_hi: float
+
+
+class MuscleIn(NamedTuple):
+    """The muscles' constants: per unit (unit_constants) and scalar (pack_params)."""
+
+    rte: np.ndarray  # (M, U) recruitment thresholds (excitation)
+    fmax: np.ndarray  # (M, U) peak forces (N)
+    kse: np.ndarray  # (M, U) tendon stiffness (N/m^2)
+    keys: np.ndarray  # (T, M, U) uint64 random-stream keys
+    mp: np.ndarray  # (NPARAM,) scalar constants, indexed by P_*
+
+
+class UnitState(NamedTuple):
+    """Per-unit state, each (T, M, U), updated in place: the first five carry over
+    from step to step, out_* are what the last step produced."""
+
+    g: np.ndarray  # Ca2+ concentration gamma (mol/l)
+    l: np.ndarray  # CE length lce (m)
+    n: np.ndarray  # held normalised firing rate nFR
+    tn: np.ndarray  # next discharge time (s); inf = not recruited
+    c: np.ndarray  # uint64 draw counter of the unit's stream
+    out_f: np.ndarray  # tendon force (N)
+    out_q: np.ndarray  # active state q
+    out_s: np.ndarray  # uint8: discharged in the step
+
+
+# placeholders of ControlIn's arrays for controllers that do not use them (never
+# written; writable, so they type like the arrays they stand for: one specialisation)
+_NO_E0 = np.zeros((1, 2))
+_NO_PLAN = np.zeros(0)
+_NO_TABLE = np.zeros((2, 2))
+
+
+class ControlIn(NamedTuple):
+    """The controller (kind CTRL_*, and each kind's constants) and the resistive
+    field.  Every field but kind has a default, so a controller names only its own."""
+
+    kind: int  # CTRL_CONSTANT or CTRL_MOVEMENT
+    # CTRL_CONSTANT
+    e0: np.ndarray = _NO_E0  # (T, M) excitations held for the whole run
+    # CTRL_MOVEMENT (neuroelbow.movement): plan sampled at t = k dt, k = 0..nsteps-1
+    plan_angle: np.ndarray = _NO_PLAN  # planned angle (rad)
+    plan_speed: np.ndarray = _NO_PLAN  # planned speed (rad/s)
+    plan_torque: np.ndarray = _NO_PLAN  # feed-forward torque (N m)
+    kp: float = 0.0  # PD feedback on the angle error (N m/rad)
+    kd: float = 0.0  # and on the speed error (N m s/rad)
+    f_cc: float = 0.0  # co-contraction force of each muscle (N)
+    delay_steps: int = 0  # feedback delay (steps); sizes Outputs' delay lines
+    feedback: bool = False  # PD feedback on
+    inv_table: np.ndarray = _NO_TABLE  # (NL, NF) excitation at (l_mtc, force), see interp_excitation
+    inv_l0: float = 0.0  # its grid: lengths inv_l0 + i inv_dl (m),
+    inv_dl: float = 1.0
+    inv_df: float = 1.0  # forces j inv_df (N)
+    # the resistive field (any controller), torque in field_torque
+    field_kind: int = FIELD_NONE  # FIELD_*
+    field_level: float = 0.0  # N m (constant) or N m s/rad (viscous)
+    field_omega0: float = 1.0  # rad/s: the constant field's smoothing speed
+
+
+class Outputs(NamedTuple):
+    """What simulate() writes besides the units, kept by the caller so a run may
+    be cut into chunks."""
+
+    hist: np.ndarray  # (T, NCHANNEL, nsteps) the record, channels CH_*
+    err: np.ndarray  # (T, NERR): E_CODE (ERR_*), E_STEP, E_VALUE; a trial with a code set is skipped
+    det_trial: int  # trial whose units are recorded (-1: none)
+    det_f: np.ndarray  # (nsteps, M, U) its unit forces (N), or size 0
+    det_q: np.ndarray  # (nsteps, M, U) active states, or size 0
+    det_s: np.ndarray  # (nsteps, M, U) uint8 discharges, or size 0
+    buf_angle: np.ndarray  # (T, delay_steps + 1) the feedback delay lines: angle (rad)
+    buf_speed: np.ndarray  # and speed (rad/s), ring buffers indexed k % (delay_steps + 1)
+
+
+@functools.lru_cache(maxsize=None)
+def _casts(cls):
+    """Per field of a group class: float, int or bool for a scalar, else None."""
+    hints = typing.get_type_hints(cls)  # resolves the string annotations
+    return tuple(hints[f] if hints[f] in (float, int, bool) else None for f in cls._fields)
+
+
+def conform(group):
+    """An input group (PlantIn, MuscleIn, ControlIn: arrays may be copied) with each
+    scalar field cast to its annotated type and each array made C-contiguous and
+    writable.  A float where an int is declared (or a numpy bool, a read-only
+    table) would make numba compile, and cache, another specialisation of
+    simulate; this keeps one.  An int field refuses a non-integral value."""
+    vals = []
+    for name, cast, v in zip(group._fields, _casts(type(group)), group):
+        if cast is int:
+            if v != int(v):
+                raise ValueError(f"{type(group).__name__}.{name} must be an integer, not {v!r}")
+            v = int(v)
+        elif cast is not None:
+            v = cast(v)
+        elif isinstance(v, np.ndarray) and not (v.flags.c_contiguous and v.flags.writeable):
+            v = np.array(v, order="C")
+        vals.append(v)
+    group = type(group)(*vals)
+    if isinstance(group, ControlIn) and (group.kind not in CTRL_KINDS or group.field_kind not in FIELD_KINDS):
+        raise ValueError(f"controller kind {group.kind} / field kind {group.field_kind} has no kernel branch "
+                         f"(CTRL_KINDS {CTRL_KINDS}, FIELD_KINDS {FIELD_KINDS})")
+    return group
 
 
 # ========================================================================================
@@ -205,13 +365,12 @@ def ce_velocity(f, q, fiso, lce, mp):
 
 
 @jit
-def muscles_step_trial(i, t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn, c,
-                       out_f, out_q, out_s, force):
+def muscles_step_trial(i, t, dt, e, lmtc, mus, st, force):
     """Trial i's muscles by one step dt from time t (s).
 
     e, lmtc, force: (M,) excitation, musculotendon length (m), muscle force (N, the
-    sum of the units' tendon forces at the step's start).  State arrays (T, M, U)
-    are updated in place at [i].
+    sum of the units' tendon forces at the step's start).  mus: MuscleIn; st:
+    UnitState, whose (T, M, U) arrays are updated in place at [i].
 
     Discharge process (docs/model.md §2): while E >= RTE the unit fires at
     FR = min(g (E - RTE) + mfr, FR_max); at each discharge the next ISI is
@@ -231,6 +390,9 @@ def muscles_step_trial(i, t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn,
     branch-free and vectorises; the force sum is a third, ordered loop so its
     rounding does not depend on vector width.
     """
+    rte, fmax, kse, keys, mp = mus.rte, mus.fmax, mus.kse, mus.keys, mus.mp
+    n, tn, c, out_s = st.n, st.tn, st.c, st.out_s
+    g, l, out_f, out_q = st.g, st.l, st.out_f, st.out_q
     gain, mfr, frmax, cv, refr = mp[P_GAIN], mp[P_MFR], mp[P_FRMAX], mp[P_CV], mp[P_REFR]
     slack, cmax, t_act, t_rel = mp[P_SLACK], mp[P_C], mp[P_TAU_ACT], mp[P_TAU_REL]
     t_end = t + dt
@@ -287,27 +449,28 @@ def muscles_step_trial(i, t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn,
 @pjit
 def step_muscles(t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn, c,
                  out_f, out_q, out_s, force):
-    """All trials' muscles by one step, in parallel over trials.
+    """All trials' muscles by one step, in parallel over trials (the unit kernel on
+    its own, for tests; the arrays are MuscleIn's and UnitState's, in their order).
 
     e, lmtc, force: (T, M); keys, g (gamma, mol/l), l (lce, m), n (nFR), tn (next
     discharge time, s; inf = not recruited), c (draw counter, uint64),
     out_f (tendon force, N), out_q (active state), out_s (discharged, uint8): (T, M, U)."""
+    mus = MuscleIn(rte, fmax, kse, keys, mp)
+    st = UnitState(g, l, n, tn, c, out_f, out_q, out_s)
     for i in prange(e.shape[0]):
-        muscles_step_trial(i, t, dt, e[i], lmtc[i], rte, fmax, kse, keys, mp, g, l, n, tn, c,
-                           out_f, out_q, out_s, force[i])
+        muscles_step_trial(i, t, dt, e[i], lmtc[i], mus, st, force[i])
 
 
 @pjit
-def run_muscles(nsteps, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn, c,
-                out_f, out_q, out_s, force_hist):
+def run_muscles(nsteps, dt, e, lmtc, mus, st, force_hist):
     """The muscle kernel alone for nsteps at constant e and lmtc (T, M): the
-    muscles' share of the cost floor. force_hist: (T, M, nsteps)."""
+    muscles' share of the cost floor.  mus: MuscleIn; st: UnitState (updated in
+    place); force_hist: (T, M, nsteps)."""
     nt = e.shape[0]
     for i in prange(nt):
         force = np.empty(e.shape[1])
         for k in range(nsteps):
-            muscles_step_trial(i, k * dt, dt, e[i], lmtc[i], rte, fmax, kse, keys, mp, g, l, n,
-                               tn, c, out_f, out_q, out_s, force)
+            muscles_step_trial(i, k * dt, dt, e[i], lmtc[i], mus, st, force)
             for m in range(e.shape[1]):
                 force_hist[i, m, k] = force[m]
 
@@ -366,98 +529,109 @@ def interp_excitation(force, lmtc, table, l0, dl, df):
     return a * (1 - fx) + b * fx
 
 
+@ijit
+def field_torque(control, om):
+    """The resistive field's torque (N m) at joint speed om (rad/s); movement.Field
+    is its NumPy twin (the plan's feed-forward compensates it)."""
+    if control.field_kind == FIELD_CONSTANT:
+        return -control.field_level * math.tanh(om / control.field_omega0)
+    elif control.field_kind == FIELD_VISCOUS:
+        return -control.field_level * om
+    return 0.0
+
+
 @pjit
-def simulate(k0, k1, dt, fn_step, model_addr, addrs, sens, r_flex, r_ext, theta_ref, lmtc_ref,
-             q_lo, q_hi, e0, ctrl_kind, plan, ctl, inv_table, inv_grid, field,
-             rte, fmax, kse, keys, mp, g, l, n, tn, c, out_f, out_q, out_s,
-             buf_th, buf_om, hist, det_trial, det_f, det_q, det_s, err):
+def simulate(k0, k1, dt, plant, muscles, state, control, out):
     """The closed loop for every trial, steps k0..k1-1 of dt, in parallel over trials.
 
-    Each step of each trial: read the joint angle and speed from its MjData; set the
-    excitations (constant e0, or the movement controller); set l_mtc from the angle;
-    advance the 2 x U units (their tendon forces at the step's start are the muscle
-    forces); write the forces to ctrl (N; the gear is the moment arm) and the
-    resistive field to qfrc_applied; call mj_step.
+    plant: PlantIn, muscles: MuscleIn, state: UnitState, control: ControlIn,
+    out: Outputs (the named tuples above document each field's shape and unit).
 
-    Shapes: addrs (T, NADDR) int64 of each trial's MjData; sens (3,) sensordata
-    offsets of angle, velocity, torque; e0 (T, M); plan (4, nsteps): planned angle
-    (rad), speed (rad/s), feed-forward torque (N m), unused; ctl: controller
-    constants (see movement.py); inv_table (NL, NF) and inv_grid (l0, dl, df);
-    field (kind, level, omega0); buf_th, buf_om (T, delay + 1): the feedback delay
-    lines, kept by the caller so a run may be cut into chunks; hist (T, NCHANNEL,
-    nsteps); det_*: (nsteps, M, U) for trial det_trial (or size 0); err (T, 3):
-    code, step, value.  A trial with err set is skipped.
+    Each step of each trial: read the joint angle and speed from its MjData; set the
+    excitations (control.kind's branch); set l_mtc from the angle; advance the
+    2 x U units (their tendon forces at the step's start are the muscle forces);
+    write the forces to ctrl (N; the gear is the moment arm) and the resistive
+    field to qfrc_applied; call mj_step; record into out.hist (and the units of
+    out.det_trial).  A trial with an error code set is skipped; the first bad state
+    sets out.err[i] and stops the trial.
     """
+    # Every array the loop body writes is bound to a local here, outside the prange:
+    # numba (0.68, issues numba#5872, numba#7135) drops writes made through a named
+    # tuple's field inside a parallel loop.  Reads through a field are fine, and so
+    # are writes inside a called (non-inlined) function such as muscles_step_trial.
+    addrs = plant.addrs
+    hist, err, det_trial = out.hist, out.err, out.det_trial
+    det_f, det_q, det_s = out.det_f, out.det_q, out.det_s
+    buf_th, buf_om = out.buf_angle, out.buf_speed
     nt = addrs.shape[0]
-    nm = rte.shape[0]
+    nm = muscles.rte.shape[0]
+    nu = muscles.rte.shape[1]
+    nsens = max(plant.s_angle, plant.s_velocity, plant.s_torque) + 1
     for i in prange(nt):
         qpos = numba.carray(_f64_ptr(addrs[i, A_QPOS]), 1)
         qvel = numba.carray(_f64_ptr(addrs[i, A_QVEL]), 1)
         ctrl = numba.carray(_f64_ptr(addrs[i, A_CTRL]), 2)
         qfrc = numba.carray(_f64_ptr(addrs[i, A_QFRC_APPLIED]), 1)
-        sdata = numba.carray(_f64_ptr(addrs[i, A_SENSOR]), sens.max() + 1)
+        sdata = numba.carray(_f64_ptr(addrs[i, A_SENSOR]), nsens)
         qcon = numba.carray(_f64_ptr(addrs[i, A_QFRC_CONSTRAINT]), 1)
         e = np.empty(nm)
         lm = np.empty(nm)
         force = np.empty(nm)
         ndelay = buf_th.shape[1]
-        if err[i, 0] != ERR_NONE:
+        if err[i, E_CODE] != ERR_NONE:
             continue
         for k in range(k0, k1):
             t = k * dt
             th = qpos[0]
             om = qvel[0]
-            lm[0] = lmtc_ref - r_flex * (th - theta_ref)
-            lm[1] = lmtc_ref + r_ext * (th - theta_ref)
-            if ctrl_kind == CTRL_CONSTANT:
+            lm[0] = plant.lmtc_ref - plant.r_flex * (th - plant.theta_ref)
+            lm[1] = plant.lmtc_ref + plant.r_ext * (th - plant.theta_ref)
+            # --- the controller: one branch per CTRL_* kind, each sets e ---------------
+            if control.kind == CTRL_CONSTANT:
                 for m in range(nm):
-                    e[m] = e0[i, m]
-            else:
-                # movement controller (movement.py documents ctl): feed-forward torque
-                # plus optional delayed PD feedback on angle and speed error, split
-                # into flexor/extensor forces above a co-contraction force, each
-                # mapped to excitation through the inverse static relation.
+                    e[m] = control.e0[i, m]
+            elif control.kind == CTRL_MOVEMENT:
+                # feed-forward torque plus optional delayed PD feedback on angle and
+                # speed error, split into flexor/extensor forces above a
+                # co-contraction force, each mapped to excitation through the inverse
+                # static relation (docs/model.md §5; built by movement.build_inputs).
                 slot = k % ndelay
                 buf_th[i, slot] = th
                 buf_om[i, slot] = om
-                tau = plan[2, k]
-                if ctl[5] > 0.0 and k >= ndelay - 1:
+                tau = control.plan_torque[k]
+                if control.feedback and k >= ndelay - 1:
                     kd_ = k - (ndelay - 1)
                     old = (k + 1) % ndelay
-                    tau += (ctl[0] * (plan[0, kd_] - buf_th[i, old])
-                            + ctl[1] * (plan[1, kd_] - buf_om[i, old]))
-                f_cc = ctl[2]
-                ff = f_cc + (tau / r_flex if tau > 0.0 else 0.0)
-                fe = f_cc + (-tau / r_ext if tau < 0.0 else 0.0)
-                e[0] = interp_excitation(ff, lm[0], inv_table, inv_grid[0], inv_grid[1], inv_grid[2])
-                e[1] = interp_excitation(fe, lm[1], inv_table, inv_grid[0], inv_grid[1], inv_grid[2])
-            muscles_step_trial(i, t, dt, e, lm, rte, fmax, kse, keys, mp, g, l, n, tn, c,
-                               out_f, out_q, out_s, force)
-            if field[0] == FIELD_CONSTANT:
-                tres = -field[1] * math.tanh(om / field[2])
-            elif field[0] == FIELD_VISCOUS:
-                tres = -field[1] * om
-            else:
-                tres = 0.0
+                    tau += (control.kp * (control.plan_angle[kd_] - buf_th[i, old])
+                            + control.kd * (control.plan_speed[kd_] - buf_om[i, old]))
+                f_cc = control.f_cc
+                ff = f_cc + (tau / plant.r_flex if tau > 0.0 else 0.0)
+                fe = f_cc + (-tau / plant.r_ext if tau < 0.0 else 0.0)
+                e[0] = interp_excitation(ff, lm[0], control.inv_table, control.inv_l0, control.inv_dl,
+                                         control.inv_df)
+                e[1] = interp_excitation(fe, lm[1], control.inv_table, control.inv_l0, control.inv_dl,
+                                         control.inv_df)
+            muscles_step_trial(i, t, dt, e, lm, muscles, state, force)
+            tres = field_torque(control, om)
             ctrl[0] = force[0]
             ctrl[1] = force[1]
             qfrc[0] = tres
-            _call_mj_step(fn_step, model_addr, addrs[i, A_DATA])
+            _call_mj_step(plant.mj_step, plant.model, addrs[i, A_DATA])
             hist[i, CH_F_FLEX, k] = force[0]
             hist[i, CH_F_EXT, k] = force[1]
             hist[i, CH_E_FLEX, k] = e[0]
             hist[i, CH_E_EXT, k] = e[1]
-            hist[i, CH_ANGLE, k] = sdata[sens[0]]
-            hist[i, CH_VEL, k] = sdata[sens[1]]
-            hist[i, CH_TORQUE, k] = sdata[sens[2]]
+            hist[i, CH_ANGLE, k] = sdata[plant.s_angle]
+            hist[i, CH_VEL, k] = sdata[plant.s_velocity]
+            hist[i, CH_TORQUE, k] = sdata[plant.s_torque]
             hist[i, CH_HOLD, k] = -qcon[0]
             hist[i, CH_RESIST, k] = tres
             if i == det_trial:
                 for m in range(nm):
-                    for u in range(rte.shape[1]):
-                        det_f[k, m, u] = out_f[i, m, u]
-                        det_q[k, m, u] = out_q[i, m, u]
-                        det_s[k, m, u] = out_s[i, m, u]
+                    for u in range(nu):
+                        det_f[k, m, u] = state.out_f[i, m, u]
+                        det_q[k, m, u] = state.out_q[i, m, u]
+                        det_s[k, m, u] = state.out_s[i, m, u]
             # numerical guards: stop this trial at the first bad state
             s = force[0] + force[1] + qpos[0] + qvel[0]
             # MuJoCo's Euler step ends with qpos += dt * qvel (the new qvel); a step
@@ -465,19 +639,19 @@ def simulate(k0, k1, dt, fn_step, model_addr, addrs, sens, r_flex, r_ext, theta_
             # (as it does on a bad acceleration, mjWARN_BADQACC)
             jump = qpos[0] - (th + dt * qvel[0])
             if math.isfinite(s) and abs(jump) > 1e-9 * (1.0 + abs(th)):
-                err[i, 0] = ERR_RESET
-                err[i, 1] = k
-                err[i, 2] = th
+                err[i, E_CODE] = ERR_RESET
+                err[i, E_STEP] = k
+                err[i, E_VALUE] = th
                 break
             if not math.isfinite(s):
-                err[i, 0] = ERR_NONFINITE
-                err[i, 1] = k
-                err[i, 2] = s
+                err[i, E_CODE] = ERR_NONFINITE
+                err[i, E_STEP] = k
+                err[i, E_VALUE] = s
                 break
-            if qpos[0] < q_lo or qpos[0] > q_hi:
-                err[i, 0] = ERR_RANGE
-                err[i, 1] = k
-                err[i, 2] = qpos[0]
+            if qpos[0] < plant.q_lo or qpos[0] > plant.q_hi:
+                err[i, E_CODE] = ERR_RANGE
+                err[i, E_STEP] = k
+                err[i, E_VALUE] = qpos[0]
                 break
 
 

@@ -8,8 +8,12 @@ The controller stands for the nervous system:
     (noise-free) force-excitation relation at its current length;
 (b) feedback (optional): delayed PD on angle and speed error, added to the torque.
 
-ctl vector read by kernels.simulate: [kp (N m/rad), kd (N m s/rad), cocontraction force
-(N), unused, delay (steps), feedback on (1/0)].
+:func:`build_inputs` hands the compiled loop a ``kernels.ControlIn`` of kind
+CTRL_MOVEMENT: the plan (plan_angle, plan_speed, plan_torque), the constants (kp,
+kd, f_cc, delay_steps, feedback), the inverse table and its grid, and the field
+(field_kind from ``FIELDS``, field_level, field_omega0).  The kernel's branch for
+it is in ``kernels.simulate``; the field's torque in ``kernels.field_torque``, whose
+twin is ``Field.torque`` here (kernels' module docstring: adding a field or a law).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from . import measures as M
 from .params import ControllerParams, ModelParams, ParameterError, bad_value
 from .plant import ANGLE_TOL_RAD, Plant
 
+# field name -> the kernel's FIELD_* code (its torque: kernels.field_torque, twin Field.torque)
 FIELDS = {"none": K.FIELD_NONE, "constant": K.FIELD_CONSTANT, "viscous": K.FIELD_VISCOUS}
 
 
@@ -187,12 +192,14 @@ def build_inputs(params, plant, plan: FlexionPlan, field: Field):
     theta, w, a = plan.sample(plant.dt)
     table, grid, fmax_static = inverse_table(params, plant)
     tau = plant.inertia_kg_m2 * a + plant.damping_nms * w - field.torque(w) - plant.gravity_torque_nm(theta)
-    planarr = np.stack([theta, w, tau, np.zeros_like(w)])
     f_cc = ctl.cocontraction_pct_mvc / 100.0 * fmax_static
     _check_feasible(params, plant, theta, tau, f_cc, field)
-    ctlv = np.array([ctl.kp_nm_per_rad, ctl.kd_nms_per_rad, f_cc, 0.0,
-                     int(round(ctl.delay_s / plant.dt)), 1.0 if ctl.feedback else 0.0])
-    fld = np.array([FIELDS[field.kind], field.level, math.radians(field.omega0_deg_s)])
+    control = K.ControlIn(  # K.conform (below) casts the scalars to their declared types
+        kind=K.CTRL_MOVEMENT, plan_angle=theta, plan_speed=w, plan_torque=tau,
+        kp=ctl.kp_nm_per_rad, kd=ctl.kd_nms_per_rad, f_cc=f_cc,
+        delay_steps=round(ctl.delay_s / plant.dt), feedback=ctl.feedback,
+        inv_table=table, inv_l0=grid[0], inv_dl=grid[1], inv_df=grid[2],
+        field_kind=FIELDS[field.kind], field_level=field.level, field_omega0=math.radians(field.omega0_deg_s))
     r_f, r_e = plant.moment_arms_m
     th_ref = math.radians(params.plant.theta_ref_deg)
     lref = params.muscle.l_mtc_ref_m
@@ -201,8 +208,7 @@ def build_inputs(params, plant, plan: FlexionPlan, field: Field):
     fe = f_cc + max(-t0, 0) / r_e
     e_init = np.array([K.interp_excitation(ff, lref - r_f * (theta[0] - th_ref), table, *grid),
                        K.interp_excitation(fe, lref + r_e * (theta[0] - th_ref), table, *grid)])
-    mv = engine.MovementInputs(plan=planarr, ctl=ctlv, inv_table=np.array(table), inv_grid=grid, field=fld,
-                               theta0_rad=float(theta[0]), e_init=e_init)
+    mv = engine.MovementInputs(control=K.conform(control), theta0_rad=float(theta[0]), e_init=e_init)
     return mv, theta.size, fmax_static
 
 

@@ -200,6 +200,8 @@ def table(outcomes) -> str:
     for args, _, _, p in outcomes:
         cmd = "neuroelbow " + " ".join(a if a and " " not in a else repr(a) for a in args)
         msg = p.stderr.strip().splitlines()[-1].removeprefix("neuroelbow: error: ")
+        # the machine's free memory varies from run to run; the table shows its place
+        msg = re.sub(r"more than the [0-9.]+ [kMGTPE]?B available", "more than the N GB available", msg)
         rows.append(f"| `{cmd}` | {msg.replace('|', '/')} |")
     return "\n".join(rows)
 

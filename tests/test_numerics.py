@@ -236,9 +236,10 @@ def _push(params, plant, nsteps):
 
     p = dataclasses.replace(params, controller=dataclasses.replace(params.controller, feedback=False))
     mv, _, _ = build_inputs(p, plant, FlexionPlan(start_deg=100, amplitude_deg=40, speed_deg_s=20), Field())
-    plan = np.zeros((4, nsteps))
-    plan[2] = 60.0  # 60 N m of feed-forward flexion torque: nothing holds the arm
-    return dataclasses.replace(mv, plan=plan)
+    # 60 N m of feed-forward flexion torque: nothing holds the arm
+    control = mv.control._replace(plan_angle=np.zeros(nsteps), plan_speed=np.zeros(nsteps),
+                                  plan_torque=np.full(nsteps, 60.0))
+    return dataclasses.replace(mv, control=control)
 
 
 def test_nonfinite_state_stops_the_run_with_a_clear_error(params, plant, monkeypatch):

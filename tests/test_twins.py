@@ -76,9 +76,11 @@ def _controller_twin(params, plant, mv, keys, nsteps, delay_error=0):
     st, (rte, fmax, kse), _ = engine.build_state(params, keys, np.broadcast_to(mv.e_init, (T, 2)),
                                                  np.broadcast_to(lm0, (T, 2)))
     trials = plant.make_trials(T, isometric=False, theta0_rad=th0)
-    kp, kd, f_cc, _, delay, feedback = mv.ctl
-    delay = int(delay) + delay_error
-    kind, level, omega0 = mv.field
+    cin = mv.control
+    kp, kd, f_cc, feedback = cin.kp, cin.kd, cin.f_cc, cin.feedback
+    delay = cin.delay_steps + delay_error
+    kind, level, omega0 = cin.field_kind, cin.field_level, cin.field_omega0
+    grid = (cin.inv_l0, cin.inv_dl, cin.inv_df)
     out = np.zeros((T, K.NCHANNEL, nsteps))
     for i in range(T):
         twin = R.Twin(params, rte, fmax, kse, keys[i])
@@ -90,13 +92,14 @@ def _controller_twin(params, plant, mv, keys, nsteps, delay_error=0):
             ths.append(th)
             oms.append(om)
             lm = np.array([lref - r_f * (th - th_ref), lref + r_e * (th - th_ref)])
-            tau = mv.plan[2, k]
+            tau = cin.plan_torque[k]
             if feedback and k >= delay:
-                tau += kp * (mv.plan[0, k - delay] - ths[k - delay]) + kd * (mv.plan[1, k - delay] - oms[k - delay])
+                tau += (kp * (cin.plan_angle[k - delay] - ths[k - delay])
+                        + kd * (cin.plan_speed[k - delay] - oms[k - delay]))
             ff = f_cc + max(tau, 0.0) / r_f
             fe = f_cc + max(-tau, 0.0) / r_e
-            e = np.array([_bilinear(ff, lm[0], mv.inv_table, mv.inv_grid),
-                          _bilinear(fe, lm[1], mv.inv_table, mv.inv_grid)])
+            e = np.array([_bilinear(ff, lm[0], cin.inv_table, grid),
+                          _bilinear(fe, lm[1], cin.inv_table, grid)])
             fse, _, _ = twin.step(k * plant.dt, plant.dt, e[:, None], lm[:, None], g, l, n, tn, c)
             force = [sum(fse[m].tolist()) for m in range(2)]
             if kind == K.FIELD_CONSTANT:
@@ -226,6 +229,30 @@ def test_flexion_bit_identical_across_threads_and_chunks(params, plant):
     assert not np.array_equal(ref[0], ref[1])  # the trials differ: the comparison is not trivial
     for k, h in runs.items():
         np.testing.assert_array_equal(h, ref, err_msg=str(k))
+
+
+@pytest.mark.parametrize("moving", [False, True], ids=["isometric", "flexion"])
+def test_detail_trial_records_its_units(params, plant, moving):
+    """The per-unit detail kernels.simulate writes for detail_trial is that trial's:
+    its unit forces, summed in unit order as the kernel sums them, equal the recorded
+    muscle forces bit for bit, at every step.  Guards the outputs reaching the caller
+    (numba drops writes through a named tuple's field inside a parallel loop)."""
+    keys = engine.trial_keys(6, engine.STREAM_FLEX, np.arange(3), 2, params.pool.n_units)
+    nsteps = 400
+    if moving:
+        mv, _, _ = movement.build_inputs(params, plant, SHORT, Field("viscous", 0.5))
+        res = engine.run(params, plant, keys, nsteps, movement=mv, detail_trial=1, chunk_steps=150)
+    else:
+        res = engine.run(params, plant, keys, nsteps, excitation=np.array([[30.0, 10.0]]), detail_trial=1,
+                         chunk_steps=150)
+    det = res.detail
+    assert det["trial"] == 1 and det["unit_force_n"].shape == (nsteps, 2, params.pool.n_units)
+    for m, ch in ((0, K.CH_F_FLEX), (1, K.CH_F_EXT)):
+        sums = np.array([sum(det["unit_force_n"][k, m].tolist()) for k in range(nsteps)])
+        np.testing.assert_array_equal(sums, res.hist[1, ch])
+        assert not np.array_equal(res.hist[0, ch], res.hist[1, ch])  # another trial's would not match
+    assert det["spikes"].sum() > 0
+    assert ((det["active_state"] > 0) & (det["active_state"] <= 1)).all()
 
 
 # --- the planned flexion ------------------------------------------------------------------
