@@ -54,24 +54,29 @@ def test_replay_detects_a_changed_number(tmp_path):
     assert r.returncode == 1 and "DIFFERS" in r.stdout and "cv_speed_pct" in r.stdout
 
 
-def test_ctrl_c_during_sweep_writes_finished_conditions_as_partial(tmp_path):
+@pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
+def test_interrupted_sweep_keeps_finished_conditions(tmp_path, sig, status):
+    """Ctrl-C and SIGTERM (a batch scheduler, `docker stop`) alike: the finished
+    conditions are written marked partial, the recorded condition's .rrd is complete,
+    no temporary file is left, and the exit status says which signal."""
     env = dict(os.environ, RERUN_ANALYTICS="false")
     proc = subprocess.Popen([sys.executable, "-m", "neuroelbow.cli", "sweep", "--speeds", "10",
                              "--resistances", "0,0.5,1,2,4,8,16,32", "--amplitude", "20", "--trials", "2",
-                             "--json", "s.json"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                             "--json", "s.json", "--rrd", "s.rrd"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300
     while time.time() < deadline:  # wait for the first finished condition
         line = proc.stderr.readline()
         if "conditions" in line and "done" in line:
             break
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     out, err = proc.communicate(timeout=300)
-    assert proc.returncode == 130, err
+    assert proc.returncode == status, err
     d = json.loads((tmp_path / "s.json").read_text())
     assert d["partial"] is True
     assert 1 <= len(d["conditions"]) < 8
-    assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+    assert (tmp_path / "s.rrd").read_bytes()[:4] == b"RRF2"  # the recorded (first) condition finished
+    assert not [f for f in os.listdir(tmp_path) if f.endswith((".tmp", ".probe"))]
 
 
 def test_json_written_atomically_and_never_with_nan(tmp_path, monkeypatch):

@@ -100,27 +100,7 @@ def test_new_files_follow_the_umask_and_overwrites_keep_their_mode(tmp_path, uma
     assert not [f for f in os.listdir(tmp_path) if f.endswith((".tmp", ".probe"))]
 
 
-# --- 5: SIGTERM like Ctrl-C -------------------------------------------------------------------
-def test_sigterm_during_sweep_keeps_finished_conditions_and_exits_143(tmp_path):
-    proc = subprocess.Popen([sys.executable, "-m", "neuroelbow.cli", "sweep", "--speeds", "10",
-                             "--resistances", "0,0.5,1,2,4,8", "--amplitude", "20", "--trials", "2",
-                             "--json", "s.json", "--rrd", "s.rrd"], cwd=tmp_path,
-                            env=dict(os.environ, RERUN_ANALYTICS="false"), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 300
-    while time.time() < deadline:  # wait for the first finished condition
-        line = proc.stderr.readline()
-        if "conditions" in line and "done" in line:
-            break
-    proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=300)
-    assert proc.returncode == 143, err
-    d = json.loads((tmp_path / "s.json").read_text())
-    assert d["partial"] is True and 1 <= len(d["conditions"]) < 6
-    assert (tmp_path / "s.rrd").read_bytes()[:4] == b"RRF2"  # the recorded (first) condition finished
-    assert not [f for f in os.listdir(tmp_path) if f.endswith((".tmp", ".probe"))]
-
-
+# --- 5: SIGTERM like Ctrl-C (the sweep's case: test_reproducibility) ------------------------------
 def test_interrupted_recording_leaves_no_temporary_file(tmp_path, model, monkeypatch):
     import viz.record as record
 
