@@ -15,8 +15,6 @@ import stat
 import subprocess
 import sys
 import threading
-import time
-from pathlib import Path
 
 import mujoco
 import numba
