@@ -1,7 +1,7 @@
 """One slow flexion against a constant resistive torque, recorded for the Rerun viewer.
 
 The forearm flexes from 40 deg at a planned constant speed under muscle control
-(feed-forward inverse model plus delayed PD feedback) against a constant field of
+(feed-forward inverse model plus delayed PD feedback) against a load of
 -R tanh(omega / 1 deg/s) N m.  The script prints the condition's measures (mean +- SD
 across trials) and each trial's, then writes trial 0 as DIR/flexion.rrd: the 3D
 forearm, kinematics, both muscles and, because the run kept trial 0's per-unit traces
@@ -44,7 +44,7 @@ def main(argv=None):
     args.out.mkdir(parents=True, exist_ok=True)
     settings = QUICK if args.quick else REALISTIC
 
-    fx = ne.flexion(ne.Model(), start_deg=40.0, field=ne.Field("constant", 1.0), seed=0,
+    fx = ne.flexion(ne.Model(), start_deg=40.0, field=ne.Field("load", 1.0), seed=0,
                     detail_trial=0,  # keep trial 0's per-unit traces for the recording
                     **settings)
 

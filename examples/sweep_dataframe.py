@@ -36,7 +36,7 @@ def main(argv=None):
     args.out.mkdir(parents=True, exist_ok=True)
     settings = QUICK if args.quick else REALISTIC
 
-    sw = ne.sweep(ne.Model(), field="constant", seed=0, progress=True, **settings)  # progress bar on stderr
+    sw = ne.sweep(ne.Model(), field="load", seed=0, progress=True, **settings)  # progress bar on stderr
 
     summary = sw.to_frame()                 # one row per (speed, resistance)
     per_trial = sw.to_frame("per_trial")    # one row per trial of every condition
@@ -60,7 +60,7 @@ def main(argv=None):
         line = ax.errorbar(cond["resistance_nm"], cond["cv_speed_pct"], yerr=cond["cv_speed_pct_sd"].fillna(0.0),
                            fmt="o-", capsize=3, label=f"{speed:g} deg/s")
         ax.plot(trials["resistance_nm"], trials["cv_speed_pct"], ".", alpha=0.3, color=line[0].get_color())
-    ax.set_xlabel("resistive torque, constant field (N m)")
+    ax.set_xlabel("resistive torque, load field (N m)")
     ax.set_ylabel("CV of speed (%)")
     ax.set_title(f"Speed variability at constant speed ({sw.run['trials']} trials per condition)")
     ax.set_ylim(bottom=0)

@@ -312,8 +312,8 @@ def cmd_demo(args) -> int:
                         seed=0, log=_log)
     print_result(iso.run)
     iso.to_json(names["isometric.json"])
-    print("\nslow flexion 40 -> 80 deg at 5 deg/s against 1 N m constant resistance, 10 trials")
-    fx = api.flexion(model, speed_deg_s=5.0, amplitude_deg=40.0, start_deg=40.0, field=api.Field("constant", 1.0),
+    print("\nslow flexion 40 -> 80 deg at 5 deg/s against a 1 N m load, 10 trials")
+    fx = api.flexion(model, speed_deg_s=5.0, amplitude_deg=40.0, start_deg=40.0, field=api.Field("load", 1.0),
                      trials=10, seed=0, detail_trial=0 if rec else -1, progress=True)
     print_result(fx.run)
     fx.to_json(names["flex.json"])
@@ -363,7 +363,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .movement import FIELDS
+    from .movement import DEFAULT_FIELD, FIELDS
 
     p = _Parser(prog="neuroelbow", description="neuroelbow: force and movement "
                                 "variability of slow elbow movements (motor-unit pools, Hill muscles, MuJoCo)")
@@ -399,8 +399,9 @@ def build_parser() -> argparse.ArgumentParser:
     def flex_common(sp):
         sp.add_argument("--amplitude", default=40.0, type=number, help="flexion amplitude in deg (default 40)")
         sp.add_argument("--start", default=40.0, type=number, help="start angle in deg of flexion (default 40)")
-        sp.add_argument("--field", default="constant", choices=FIELDS,
-                        help="resistive field (default constant: -R tanh(omega / 1 deg/s) N m)")
+        sp.add_argument("--field", default=DEFAULT_FIELD, choices=FIELDS,
+                        help="resistive field: load = -R N m at every speed (default), coulomb = "
+                             "-R tanh(omega / 1 deg/s) N m, viscous = -B omega (B in N m s/rad), none")
         sp.add_argument("--cocontraction", type=number,
                         help="co-contraction in %%MVC (default: controller.cocontraction_pct_mvc = 2)")
         sp.add_argument("--feedback", type=on_off, help="delayed feedback on|off (default: controller.feedback = on)")

@@ -80,7 +80,7 @@ __all__ = ["pulse_torque", "analysis_window", "fit_impedance", "impedance_from_t
 #   includes the reflex.
 # * speed: the pulse's speed deviation is ~15-25 deg/s per N m (peak_velocity_deviation_deg_s
 #   reports it).  Keep it well below the movement's speed, or the force-velocity
-#   relation and a constant field's tanh(omega / 1 deg/s) are probed across zero speed:
+#   relation and a coulomb field's tanh(omega / 1 deg/s) are probed across zero speed:
 #   0.3 N m (4.5-7 deg/s) suits 15-20 deg/s and faster; scale the amplitude down with
 #   the speed below that (~0.015 N m per deg/s: 0.075 N m at 5 deg/s).
 # * a 0.5 s window from 20 ms before onset: the response has peaked and is decaying

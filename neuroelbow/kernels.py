@@ -111,9 +111,9 @@ CHANNELS = ("flexor_force_n", "extensor_force_n", "flexor_excitation", "extensor
 
 # --- controller kinds and field kinds ---------------------------------------------------
 CTRL_CONSTANT, CTRL_MOVEMENT = 0, 1
-FIELD_NONE, FIELD_CONSTANT, FIELD_VISCOUS = 0, 1, 2
+FIELD_NONE, FIELD_COULOMB, FIELD_VISCOUS, FIELD_LOAD = 0, 1, 2, 3
 CTRL_KINDS = (CTRL_CONSTANT, CTRL_MOVEMENT)  # those simulate() has a branch for
-FIELD_KINDS = (FIELD_NONE, FIELD_CONSTANT, FIELD_VISCOUS)  # those field_torque() has
+FIELD_KINDS = (FIELD_NONE, FIELD_COULOMB, FIELD_VISCOUS, FIELD_LOAD)  # those field_torque() has
 
 # --- error codes reported by simulate(), and the columns of its error table -------------
 ERR_NONE, ERR_NONFINITE, ERR_RANGE, ERR_RESET = 0, 1, 2, 3
@@ -215,8 +215,8 @@ class ControlIn(NamedTuple):
     inv_df: float = 1.0  # forces j inv_df (N)
     # the resistive field (any controller), torque in field_torque
     field_kind: int = FIELD_NONE  # FIELD_*
-    field_level: float = 0.0  # N m (constant) or N m s/rad (viscous)
-    field_omega0: float = 1.0  # rad/s: the constant field's smoothing speed
+    field_level: float = 0.0  # N m (load, coulomb) or N m s/rad (viscous)
+    field_omega0: float = 1.0  # rad/s: the coulomb field's smoothing speed
 
 
 class Outputs(NamedTuple):
@@ -533,7 +533,9 @@ def interp_excitation(force, lmtc, table, l0, dl, df):
 def field_torque(control, om):
     """The resistive field's torque (N m) at joint speed om (rad/s); movement.Field
     is its NumPy twin (the plan's feed-forward compensates it)."""
-    if control.field_kind == FIELD_CONSTANT:
+    if control.field_kind == FIELD_LOAD:
+        return -control.field_level
+    elif control.field_kind == FIELD_COULOMB:
         return -control.field_level * math.tanh(om / control.field_omega0)
     elif control.field_kind == FIELD_VISCOUS:
         return -control.field_level * om

@@ -32,7 +32,11 @@ from .params import ControllerParams, ModelParams, ParameterError, bad_value
 from .plant import ANGLE_TOL_RAD, Plant
 
 # field name -> the kernel's FIELD_* code (its torque: kernels.field_torque, twin Field.torque)
-FIELDS = {"none": K.FIELD_NONE, "constant": K.FIELD_CONSTANT, "viscous": K.FIELD_VISCOUS}
+FIELDS = {"load": K.FIELD_LOAD, "coulomb": K.FIELD_COULOMB, "viscous": K.FIELD_VISCOUS, "none": K.FIELD_NONE}
+# the default field: a pure torque, which adds no impedance of its own (see Field)
+DEFAULT_FIELD = "load"
+# names an earlier version used, for a one-line error that says what they became
+RENAMED_FIELDS = {"constant": "coulomb"}
 
 
 @dataclass(frozen=True)
@@ -129,14 +133,31 @@ Controller = ControllerParams
 @dataclass(frozen=True)
 class Field:
     """Resistive torque applied in MuJoCo (qfrc_applied), as an exoskeleton would.
-    constant: -level tanh(omega / omega0) N m (opposes the motion, smoothed within
-    omega0 = 1 deg/s of zero speed so it does not chatter); viscous: -level omega."""
 
-    kind: str = "none"
+    * ``load``: -level N m at every speed, like a weight on a pulley that opposes
+      flexion.  A pure torque: it adds no stiffness or damping to the joint (its
+      derivative in omega is 0), so all it changes is the force the flexor must
+      hold.  The default, because it isolates the question this tool asks: more
+      force from the same motor units.
+    * ``coulomb``: -level sign(omega), smoothed as -level tanh(omega / omega0),
+      omega0 = ``omega0_deg_s`` (default 1 deg/s).  Away from zero speed it is the
+      load; within ~omega0 of zero speed it is a damper of level / omega0
+      N m s/rad (57 N m s/rad per N m at 1 deg/s), which damps every dip of the
+      speed toward 0.
+    * ``viscous``: -level omega (level in N m s/rad): adds level to the joint's
+      damping at every speed.
+    * ``none``: no field.
+    """
+
+    kind: str = DEFAULT_FIELD
     level: float = 0.0
     omega0_deg_s: float = 1.0
 
     def validate(self):
+        if self.kind in RENAMED_FIELDS:
+            what = (f"is now called {RENAMED_FIELDS[self.kind]!r} (-R tanh(omega / omega0)); "
+                    f"'load' is a constant -R")
+            raise ParameterError(f"field {self.kind!r} {what}", name="field", value=self.kind, what=what)
         if self.kind not in FIELDS:
             raise ParameterError(f"field {self.kind!r} is unknown; allowed: {', '.join(FIELDS)}",
                                  name="field", value=self.kind, what=f"is unknown; allowed: {', '.join(FIELDS)}")
@@ -144,13 +165,28 @@ class Field:
             raise bad_value("resistance_nm", self.level, "is not a finite number")
         if self.level < 0:
             raise bad_value("resistance_nm", self.level, "must be >= 0")
+        if not (isinstance(self.omega0_deg_s, (int, float)) and math.isfinite(self.omega0_deg_s)
+                and self.omega0_deg_s > 0):
+            raise bad_value("field_omega0_deg_s", self.omega0_deg_s, "must be > 0")
 
     def torque(self, omega: np.ndarray) -> np.ndarray:
-        if self.kind == "constant":
+        """The field's torque (N m) at joint speeds omega (rad/s): kernels.field_torque's twin."""
+        omega = np.asarray(omega, float)
+        if self.kind == "load":
+            return np.full_like(omega, -self.level)
+        if self.kind == "coulomb":
             return -self.level * np.tanh(omega / math.radians(self.omega0_deg_s))
         if self.kind == "viscous":
             return -self.level * omega
         return np.zeros_like(omega)
+
+    def damping_nms_per_rad(self, omega) -> np.ndarray:
+        """What the field adds to the joint's damping at speeds omega (rad/s): -d torque / d omega."""
+        omega = np.asarray(omega, float)
+        if self.kind == "coulomb":
+            w0 = math.radians(self.omega0_deg_s)
+            return self.level / w0 / np.cosh(omega / w0) ** 2
+        return np.full_like(omega, self.level if self.kind == "viscous" else 0.0)
 
 
 def inverse_table(params: ModelParams, plant: Plant):
@@ -304,7 +340,7 @@ def realtime_flexion_inputs():
     5.1 deg/s (0.5 + 0.5 + 17 + 0.5 + 1.5 s) against 1 N m."""
     plan = FlexionPlan(start_deg=30, amplitude_deg=90, speed_deg_s=90 / 17.5, ramp_s=0.5,
                        hold_before_s=0.5, hold_after_s=1.5)
-    return plan, Controller(), Field("constant", 1.0)
+    return plan, Controller(), Field("load", 1.0)
 
 
 def realtime_factor_single_trial(params, plant, repeat=3):

@@ -5,7 +5,7 @@
     import neuroelbow as ne
     model = ne.Model()                                   # defaults; or Model("my.toml"), Model({"pool": {...}})
     iso = ne.isometric(model, target_mvc=[2, 5, 10], trials=20, seed=0)
-    fx = ne.flexion(model, speed_deg_s=5, field=ne.Field("constant", 1.0), trials=10)
+    fx = ne.flexion(model, speed_deg_s=5, field=ne.Field("load", 1.0), trials=10)
     sw = ne.sweep(model, speeds=[5, 10], resistances=[0, 1, 2], trials=20, progress=True)
     iso.summary, iso.per_trial                           # flat rows: one per level / trial
     iso.to_frame(); iso.to_json("iso.json"); iso.run; fx.record("fx.rrd")
@@ -35,7 +35,7 @@ from . import engine
 from .io import Terminated, write_json_atomic
 from .isometric import IsometricProtocol, resting_force_pct, run_isometric
 from .measures import mean_sd
-from .movement import FIELDS, Field, FlexionPlan, build_inputs, inverse_table, run_flexion
+from .movement import DEFAULT_FIELD, FIELDS, Field, FlexionPlan, build_inputs, inverse_table, run_flexion
 from .params import ModelParams, ParameterError, bad_value
 from .plant import Plant
 
@@ -552,7 +552,7 @@ def _field(inputs: dict, level: float) -> Field:
 
 
 def flexion(model: Model | None = None, *, speed_deg_s: float = 5.0, amplitude_deg: float = 40.0,
-            start_deg: float = 40.0, field: Field | str = "constant", resistance_nm: float | None = None,
+            start_deg: float = 40.0, field: Field | str = DEFAULT_FIELD, resistance_nm: float | None = None,
             cocontraction_pct_mvc: float | None = None, feedback: bool | None = None, trials: int = 10,
             seed: int = 0, detail_trial: int = -1, progress=None) -> FlexionResult:
     """One slow-flexion condition: start_deg -> start_deg + amplitude_deg at
@@ -588,7 +588,7 @@ def flexion(model: Model | None = None, *, speed_deg_s: float = 5.0, amplitude_d
 
 
 def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0.5, 1.0, 2.0, 4.0),
-          field: str | Field = "constant", amplitude_deg: float = 40.0, start_deg: float = 40.0,
+          field: str | Field = DEFAULT_FIELD, amplitude_deg: float = 40.0, start_deg: float = 40.0,
           cocontraction_pct_mvc: float | None = None, feedback: bool | None = None, trials: int = 10,
           seed: int = 0, record=None, conditions=None, progress=None, log=None) -> SweepResult:
     """Slow flexion over speeds (deg/s) x resistances (field level), each condition

@@ -37,7 +37,7 @@ def test_noisy_flexion_reaches_target_and_isi_noise_raises_speed_cv(params, plan
     * every noisy trial above every noise-free one: with per-trial CVs ~N(52, 7) and
       ~N(22, 1.5), P(a noisy trial < 25 %) ~ P(z < -3.9) ~ 5e-5 per trial (measured
       min 38.4 against max 23.9)."""
-    plan, field = FlexionPlan(speed_deg_s=5.0), Field("constant", 1.0)
+    plan, field = FlexionPlan(speed_deg_s=5.0), Field("load", 1.0)
     free = dataclasses.replace(params, pool=dataclasses.replace(params.pool, isi_cv=0.0))
     n = 8
     _, noisy, _ = run_flexion(params, plant, plan, field, trials=n, seed=1)
@@ -58,7 +58,7 @@ def test_flexor_force_rises_with_resistance(params, plant):
     plan = FlexionPlan(speed_deg_s=5.0)
     forces, pct = [], []
     for level in (0.0, 1.0, 2.0, 4.0):
-        r, _, _ = run_flexion(params, plant, plan, Field("constant", level), trials=3, seed=2)
+        r, _, _ = run_flexion(params, plant, plan, Field("load", level), trials=3, seed=2)
         forces.append(r["mean_flexor_force_n"]["mean"])
         pct.append(r["mean_flexor_mvc_pct"]["mean"])
     assert np.all(np.diff(forces) > 0) and np.all(np.diff(pct) > 0)
@@ -73,3 +73,26 @@ def test_bad_plans_are_rejected(plant):
         FlexionPlan(speed_deg_s=0).validate(plant)
     with pytest.raises(ParameterError, match="unknown"):
         Field("spring", 1.0).validate()
+
+
+@pytest.mark.parametrize("kind, level", [("load", 2.0), ("coulomb", 2.0), ("viscous", 0.5), ("none", 0.0)])
+def test_field_torques_follow_their_formulas(model, kind, level):
+    """The torque the compiled loop applies (recorded with the speed it saw, MuJoCo's
+    sensor at the start of each step) is the field's formula: load -R, coulomb
+    -R tanh(omega / 1 deg/s), viscous -B omega; and Field.damping_nms_per_rad is
+    minus its slope (central difference, step 1e-6 rad/s: error O(h^2) ~ 1e-9)."""
+    import math
+
+    import neuroelbow as ne
+
+    fx = ne.flexion(model, speed_deg_s=10, amplitude_deg=30, field=ne.Field(kind, level), trials=1, seed=0)
+    om = fx.raw.channel("velocity_rad_s")[0]
+    tres = fx.raw.channel("resistive_torque_nm")[0]
+    want = {"load": -level + 0 * om, "coulomb": -level * np.tanh(om / math.radians(1.0)),
+            "viscous": -level * om, "none": 0 * om}[kind]
+    np.testing.assert_allclose(tres, want, rtol=1e-15, atol=1e-15)
+    f = ne.Field(kind, level)
+    w = np.array([-0.1, -0.01, 0.0, 0.005, 0.02, 0.3])
+    h = 1e-6
+    slope = (f.torque(w + h) - f.torque(w - h)) / (2 * h)
+    np.testing.assert_allclose(f.damping_nms_per_rad(w), -slope, rtol=1e-6, atol=1e-9)

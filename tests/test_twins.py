@@ -102,7 +102,9 @@ def _controller_twin(params, plant, mv, keys, nsteps, delay_error=0):
                           _bilinear(fe, lm[1], cin.inv_table, grid)])
             fse, _, _ = twin.step(k * plant.dt, plant.dt, e[:, None], lm[:, None], g, l, n, tn, c)
             force = [sum(fse[m].tolist()) for m in range(2)]
-            if kind == K.FIELD_CONSTANT:
+            if kind == K.FIELD_LOAD:
+                tres = -level
+            elif kind == K.FIELD_COULOMB:
                 tres = -level * math.tanh(om / omega0)
             elif kind == K.FIELD_VISCOUS:
                 tres = -level * om
@@ -118,7 +120,8 @@ def _controller_twin(params, plant, mv, keys, nsteps, delay_error=0):
 
 
 @pytest.mark.parametrize("vertical, field", [
-    pytest.param(False, Field("constant", 1.0), id="horizontal-constant-field"),
+    pytest.param(False, Field("load", 1.0), id="horizontal-load-field"),
+    pytest.param(False, Field("coulomb", 1.0), id="horizontal-coulomb-field"),
     pytest.param(True, Field("viscous", 0.5), id="vertical-viscous-field"),
 ])
 def test_movement_controller_matches_python_twin(vertical, field):
@@ -214,7 +217,7 @@ def test_flexion_bit_identical_across_threads_and_chunks(params, plant):
     the delay lines and unit state survive chunk boundaries."""
     if numba.config.NUMBA_NUM_THREADS < 2:
         pytest.skip("needs numba with >= 2 threads")
-    mv, _, _ = movement.build_inputs(params, plant, SHORT, Field("constant", 1.0))
+    mv, _, _ = movement.build_inputs(params, plant, SHORT, Field("load", 1.0))
     keys = engine.trial_keys(3, engine.STREAM_FLEX, np.arange(5), 2, params.pool.n_units)
     nsteps = 2000
     old = numba.get_num_threads()

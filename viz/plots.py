@@ -64,7 +64,7 @@ def plot_sweep(result: dict, path) -> None:
         ax.errorbar([c["resistance_nm"] for c in cs], [c["results"]["cv_speed_pct"]["mean"] for c in cs],
                     yerr=_err([c["results"]["cv_speed_pct"]["sd"] for c in cs]), fmt="o-", capsize=3,
                     label=f"{s:g} deg/s")
-    unit = "N m" if result["field"] == "constant" else "N m s/rad"
+    unit = "N m s/rad" if result["field"] == "viscous" else "N m"
     ax.set_xlabel(f"resistance ({result['field']} field, {unit})")
     ax.set_ylabel("CV of speed (%)")
     ax.set_title(f"Speed variability, last 3 s at constant speed ({result['trials']} trials each)")

@@ -17,7 +17,7 @@ Needs (none are Python dependencies of the project):
 
 The recordings are made by the CLI itself: ``neuroelbow flex --speed 5 --amplitude 40
 --rrd FILE`` (FlexionPlan(speed_deg_s=5, amplitude_deg=40), Controller(),
-Field("constant", 0.0), 10 trials, seed 0, trial 0 at full detail) and ``neuroelbow
+Field("load", 0.0), 10 trials, seed 0, trial 0 at full detail) and ``neuroelbow
 isometric --excitation 20 --trials 3 --duration 3 --discard 1 --rrd FILE``; with a CLI
 that has no --rrd, the same runs go through the API.
 """
@@ -172,7 +172,7 @@ def _cli_recording(args, path: Path) -> bool:
 def make_flex_recording(path: Path) -> Path:
     """The recording `neuroelbow flex --speed 5 --amplitude 40 --rrd flex.rrd` writes: the
     CLI itself when it has --rrd, else the same run through the API (FlexionPlan(speed_deg_s=5,
-    amplitude_deg=40), Controller(), Field("constant", 0.0), 10 trials, seed 0, trial 0, full)."""
+    amplitude_deg=40), Controller(), Field("load", 0.0), 10 trials, seed 0, trial 0, full)."""
     if _cli_recording(FLEX_CLI, path):
         return path
     from neuroelbow.movement import Controller, Field, FlexionPlan, inverse_table, run_flexion
@@ -182,7 +182,7 @@ def make_flex_recording(path: Path) -> Path:
 
     params = ModelParams()
     plant = Plant.load(params.plant)
-    plan, ctl, field = FlexionPlan(speed_deg_s=5.0, amplitude_deg=40.0), Controller(), Field("constant", 0.0)
+    plan, ctl, field = FlexionPlan(speed_deg_s=5.0, amplitude_deg=40.0), Controller(), Field("load", 0.0)
     r, per, res = run_flexion(params, plant, plan, ctl, field, trials=10, seed=0, detail_trial=0)
     info = {"scenario": "flex", "seed": 0, "trials": 10, "speed_deg_s": plan.speed_deg_s,
             "amplitude_deg": plan.amplitude_deg, "start_deg": plan.start_deg, "resistance_nm": field.level,
