@@ -20,7 +20,7 @@ from pathlib import Path
 import neuroelbow as ne
 
 REALISTIC = dict(speed_deg_s=5.0, amplitude_deg=40.0, trials=10)
-QUICK = dict(speed_deg_s=10.0, amplitude_deg=20.0, trials=2)
+QUICK = dict(speed_deg_s=10.0, amplitude_deg=20.0, trials=2, window_s=1.0)  # a 1.5 s constant phase: a 1 s window
 
 # (column of FlexionResult.summary / per_trial, label with its unit)
 MEASURES = [

@@ -25,7 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import neuroelbow as ne  # noqa: E402
 
 REALISTIC = dict(speeds=[5, 10], resistances=[0, 0.5, 1, 2, 4], amplitude_deg=40.0, trials=20)
-QUICK = dict(speeds=[10, 20], resistances=[0, 1], amplitude_deg=30.0, trials=2)
+QUICK = dict(speeds=[10, 20], resistances=[0, 1], amplitude_deg=30.0, trials=2, window_s=1.0)  # 1 s window
 
 
 def main(argv=None):

@@ -73,7 +73,7 @@ FLAGS = {"excitation": "--excitation", "target_mvc_pct": "--target-mvc", "trials
          "duration_s": "--duration", "discard_s": "--discard", "seed": "--seed", "speed_deg_s": "--speed",
          "resistance_nm": "--resistance", "amplitude_deg": "--amplitude", "start_deg": "--start",
          "cocontraction_pct_mvc": "--cocontraction", "speeds_deg_s": "--speeds", "field": "--field",
-         "detail_trial": "--trial"}
+         "detail_trial": "--trial", "window_s": "--window"}
 SWEEP_FLAGS = {**FLAGS, "resistance_nm": "--resistances", "resistances_nm": "--resistances", "speed_deg_s": "--speeds"}
 
 
@@ -179,8 +179,9 @@ def cmd_isometric(args) -> int:
 
 
 def _flex_kwargs(args) -> dict:
-    return dict(amplitude_deg=args.amplitude, start_deg=args.start, field=args.field,
-                cocontraction_pct_mvc=args.cocontraction, feedback=args.feedback, trials=args.trials, seed=args.seed)
+    return dict(amplitude_deg=args.amplitude, start_deg=args.start, field=args.field, window_s=args.window,
+                cocontraction_pct_mvc=args.cocontraction, feedback=args.feedback, trials=args.trials, seed=args.seed,
+                log=_log)
 
 
 def cmd_flex(args) -> int:
@@ -217,7 +218,7 @@ def cmd_sweep(args) -> int:
             raise UsageError("sweep records trial 0 of the chosen condition; --trial is not used")
     model = _load_model(args)
     sw = api.sweep(model, speeds=args.speeds, resistances=args.resistances, **_flex_kwargs(args), record=cond,
-                   progress=True, log=_log)
+                   progress=True)
     print_result(sw.run)
     _write_json(sw, out["--json"])
     if rec and sw.recorded is not None:
@@ -405,6 +406,8 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--cocontraction", type=number,
                         help="co-contraction in %%MVC (default: controller.cocontraction_pct_mvc = 2)")
         sp.add_argument("--feedback", type=on_off, help="delayed feedback on|off (default: controller.feedback = on)")
+        sp.add_argument("--window", default=3.0, type=number,
+                        help="CV window in s: the last WINDOW s of the constant-speed phase (default 3)")
         sp.add_argument("--trials", default=10, type=integer, help="trials per condition (default 10)")
         sp.add_argument("--seed", default=0, type=integer, help="the run's seed (default 0)")
         sp.add_argument("--json", help="write results as JSON here")

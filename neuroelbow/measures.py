@@ -14,11 +14,16 @@ __all__ = ["mean_sd", "lowpass_speed", "cv_pct", "peaks_per_s", "sparc", "ldlj"]
 
 def mean_sd(x) -> dict:
     """{"mean", "sd"} of per-trial values: the mean, and the sample SD (ddof = 1)
-    across trials, which is undefined (None, JSON null) for a single trial."""
-    x = np.asarray(x, float)
-    if x.size == 0:
+    across trials, which is undefined (None, JSON null) for a single trial.  Values
+    that are None (a measure undefined for that trial) are left out; if all are,
+    both are None."""
+    vals = [v for v in x if v is not None]
+    if len(x) == 0:
         raise ValueError("mean and SD of no values")
-    return {"mean": float(x.mean()), "sd": float(x.std(ddof=1)) if x.size > 1 else None}
+    if not vals:
+        return {"mean": None, "sd": None}
+    a = np.asarray(vals, float)
+    return {"mean": float(a.mean()), "sd": float(a.std(ddof=1)) if a.size > 1 else None}
 
 
 def lowpass_speed(speed: np.ndarray, fs_hz: float, cutoff_hz: float = 20.0, order: int = 2) -> np.ndarray:
@@ -37,9 +42,21 @@ def cv_pct(x: np.ndarray) -> float:
     return float(100.0 * x.std() / abs(m))
 
 
+# A speed peak counts as a submovement when it rises at least this fraction of the
+# target speed above the troughs either side (its prominence, scipy.signal.find_peaks):
+# DECISION.  Doeringer & Hogan (1998) counted the peaks of speed as submovements and
+# Rohrer et al. (2002, J Neurosci 22:8297) use the number of speed peaks as a
+# smoothness measure; both count peaks of a filtered speed, so a ripple far below
+# the movement's own speed is not one.  10 % of the target speed is well above the
+# 20 Hz-filtered speed's noise-free ripple (< 2 %) and well below a submovement's
+# size (a dip to ~half the target speed).
+PEAK_PROMINENCE_FRAC = 0.10
+
+
 def peaks_per_s(speed: np.ndarray, fs_hz: float, prominence: float | None = None) -> float:
-    """Local maxima of speed per second (Doeringer & Hogan's submovement count).
-    prominence: minimal peak prominence in the speed's units (default 0: every maximum)."""
+    """Peaks of speed per second (Doeringer & Hogan's submovement count).
+    prominence: minimal peak prominence in the speed's units (None: every local
+    maximum); movement.trial_measures uses PEAK_PROMINENCE_FRAC x the target speed."""
     x = np.asarray(speed, float)
     pk, _ = signal.find_peaks(x, prominence=prominence)
     return float(pk.size / (x.size / fs_hz))

@@ -51,7 +51,10 @@ class FlexionPlan:
     hold_before_s: float = 0.5
     hold_after_s: float = 1.5
 
-    def validate(self, plant: Plant) -> None:
+    def validate(self, plant: Plant, window_s: float | None = None) -> None:
+        """Refuses a plan outside the joint range, and one whose constant-speed phase
+        is shorter than 1 s or than the CV window window_s (naming the amplitude it
+        needs)."""
         lo, hi = (math.degrees(x) for x in plant.range_rad)
         tol = math.degrees(ANGLE_TOL_RAD)
         for name in ("speed_deg_s", "amplitude_deg", "start_deg", "ramp_s", "hold_before_s", "hold_after_s"):
@@ -78,6 +81,15 @@ class FlexionPlan:
                 f"amplitude {self.amplitude_deg:g} deg at {self.speed_deg_s:g} deg/s leaves "
                 f"{self.constant_s:.2f} s at constant speed; at least 1 s is needed "
                 f"(amplitude >= {self.speed_deg_s * (1 + self.ramp_s):g} deg)")
+        if window_s is not None and self.constant_s < window_s - 1e-9:
+            raise ParameterError(
+                f"amplitude {self.amplitude_deg:g} deg at {self.speed_deg_s:g} deg/s leaves "
+                f"{self.constant_s:.2f} s at constant speed, shorter than the {window_s:g} s CV window; "
+                f"it needs amplitude >= {self.speed_deg_s * (window_s + self.ramp_s):g} deg (or a shorter "
+                f"window)", name="amplitude_deg", value=self.amplitude_deg,
+                what=f"deg at {self.speed_deg_s:g} deg/s leaves {self.constant_s:.2f} s at constant speed, shorter "
+                     f"than the {window_s:g} s CV window; it needs amplitude >= "
+                     f"{self.speed_deg_s * (window_s + self.ramp_s):g} deg (or a shorter --window)")
 
     def nsteps(self, dt: float) -> int:
         """Samples of the plan (and of its run) at dt."""
@@ -278,14 +290,27 @@ MEASURE_KEYS = ("cv_speed_pct", "mean_speed_deg_s", "speed_peaks_per_s", "sparc"
                 "mean_extensor_force_n", "mean_extensor_mvc_pct")
 
 
-def trial_measures(res: engine.RunResult, plan: FlexionPlan, mvc_n: float, window_s: float = 3.0) -> list[dict]:
+# the CV of speed is reported only where the arm tracked: a trial whose mean speed over
+# the window is below this fraction of the target did not move as planned, and a CV
+# about a near-zero mean measures nothing (it is null, with a warning)
+TRACKING_MIN_FRAC = 0.5
+DEFAULT_WINDOW_S = 3.0  # Celik & O'Malley 2014: the last 3 s of the movement
+
+
+def trial_measures(res: engine.RunResult, plan: FlexionPlan, mvc_n: float,
+                   window_s: float = DEFAULT_WINDOW_S) -> list[dict]:
     """Measures per trial: speed (20 Hz zero-phase low-pass) CV over the last
-    window_s of the constant-speed phase, mean speed and peaks per second there,
-    SPARC and LDLJ of the whole movement's speed, final angle error, and the muscles'
-    mean force and %MVC in the constant-speed phase."""
+    window_s of the constant-speed phase (null where the mean speed there is below
+    TRACKING_MIN_FRAC of the target), mean speed and peaks per second there (peaks
+    rising PEAK_PROMINENCE_FRAC of the target speed above their troughs), SPARC and
+    LDLJ of the whole movement's speed, final angle error, and the muscles' mean
+    force and %MVC in the window.  The plan's constant phase must hold the window
+    (FlexionPlan.validate refuses one that does not)."""
     fs = 1.0 / res.dt
     c0, c1 = plan.constant_window()
-    w0 = max(c0, c1 - window_s)
+    if c1 - c0 < window_s - 1e-9:
+        raise ParameterError(f"the plan's constant phase ({c1 - c0:.2f} s) is shorter than the window {window_s:g} s")
+    w0 = c1 - window_s
     k0, k1 = int(round(w0 * fs)), int(round(c1 * fs))
     m0 = int(round(plan.hold_before_s * fs))
     m1 = int(round((c1 + plan.ramp_s) * fs))
@@ -298,10 +323,11 @@ def trial_measures(res: engine.RunResult, plan: FlexionPlan, mvc_n: float, windo
     for i in range(vel.shape[0]):
         v = M.lowpass_speed(vel[i], fs)
         win = v[k0:k1]
+        tracked = win.mean() >= TRACKING_MIN_FRAC * plan.speed_deg_s
         out.append({
-            "cv_speed_pct": M.cv_pct(win),
+            "cv_speed_pct": M.cv_pct(win) if tracked else None,
             "mean_speed_deg_s": float(win.mean()),
-            "speed_peaks_per_s": M.peaks_per_s(win, fs),
+            "speed_peaks_per_s": M.peaks_per_s(win, fs, prominence=M.PEAK_PROMINENCE_FRAC * plan.speed_deg_s),
             "sparc": M.sparc(v[m0:m1], fs),
             "ldlj": M.ldlj(v[m0:m1], fs),
             "final_angle_error_deg": float(ang[i, -200:].mean() - target),
@@ -318,11 +344,12 @@ def summarize(per_trial: list[dict]) -> dict:
 
 
 def run_flexion(params: ModelParams, plant: Plant, plan: FlexionPlan, field: Field, *,
-                trials: int, seed: int, detail_trial: int = -1, progress=None):
+                trials: int, seed: int, detail_trial: int = -1, progress=None,
+                window_s: float = DEFAULT_WINDOW_S):
     """Run one flexion condition with params.controller; returns (results dict,
     per-trial list, RunResult).  Trial j draws from (seed, STREAM_FLEX, j), whatever
     the condition: every condition of a sweep shares its random numbers."""
-    plan.validate(plant)
+    plan.validate(plant, window_s)
     field.validate()
     if not isinstance(trials, int) or isinstance(trials, bool) or trials < 1:
         raise bad_value("trials", trials, "must be a positive integer")
@@ -331,7 +358,7 @@ def run_flexion(params: ModelParams, plant: Plant, plan: FlexionPlan, field: Fie
     mv, nsteps, fmax_static = build_inputs(params, plant, plan, field)
     keys = engine.trial_keys(seed, engine.STREAM_FLEX, np.arange(trials), 2, params.pool.n_units)
     res = engine.run(params, plant, keys, nsteps, movement=mv, detail_trial=detail_trial, progress=progress)
-    per = trial_measures(res, plan, fmax_static)
+    per = trial_measures(res, plan, fmax_static, window_s)
     return summarize(per), per, res
 
 

@@ -11,6 +11,8 @@ def _sd(x, fmt: str) -> str:
 
 
 def _pm(d: dict, w: int, p: int, ws: int, ps: int) -> str:
+    if d["mean"] is None:  # undefined for every trial (e.g. a CV where the arm did not track)
+        return f"{'n/a':>{w}} +- {'n/a':>{ws}}"
     return f"{d['mean']:{w}.{p}f} +- {_sd(d['sd'], f'{ws}.{ps}f'):>{ws}}"
 
 
@@ -51,7 +53,8 @@ def flex_table(run: dict) -> str:
         head = (f"slow flexion: {run['start_deg']:g} -> {run['start_deg'] + run['amplitude_deg']:g} deg at "
                 f"{run['speed_deg_s']:g} deg/s, {run['trials']} trials ({run['duration_s']:.1f} s each), "
                 f"feedback {'on' if run['feedback'] else 'off'}, co-contraction "
-                f"{run['cocontraction_pct_mvc']:g} %MVC; measures over the last 3 s at constant speed")
+                f"{run['cocontraction_pct_mvc']:g} %MVC; measures over the last {run.get('window_s', 3.0):g} s at "
+                f"constant speed")
         return "\n".join([head, FLEX_HEADER, _flex_row(run["speed_deg_s"], run["resistance_nm"], run["field"],
                                                        run["results"])])
     rows = [FLEX_HEADER] + [_flex_row(c["speed_deg_s"], c["resistance_nm"], run["field"], c["results"])

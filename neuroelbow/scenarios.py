@@ -35,7 +35,7 @@ from . import engine
 from .io import Terminated, write_json_atomic
 from .isometric import IsometricProtocol, resting_force_pct, run_isometric
 from .measures import mean_sd
-from .movement import DEFAULT_FIELD, FIELDS, Field, FlexionPlan, build_inputs, inverse_table, run_flexion
+from .movement import DEFAULT_FIELD, DEFAULT_WINDOW_S, FIELDS, Field, FlexionPlan, build_inputs, inverse_table, run_flexion
 from .params import ModelParams, ParameterError, bad_value
 from .plant import Plant
 
@@ -167,7 +167,7 @@ def _nums(name, v, **kw) -> list[float]:
 
 
 # inputs a result may lack (written before they existed), with the value they had
-OPTIONAL_INPUTS = {"field_omega0_deg_s": 1.0}
+OPTIONAL_INPUTS = {"field_omega0_deg_s": 1.0, "window_s": DEFAULT_WINDOW_S}
 
 
 def _require(inputs: dict, keys, scenario: str) -> None:
@@ -184,7 +184,7 @@ def _require(inputs: dict, keys, scenario: str) -> None:
 
 ISOMETRIC_INPUTS = ("excitation", "target_mvc_pct", "trials", "duration_s", "discard_s", "seed")
 FLEX_COMMON = ("amplitude_deg", "start_deg", "field", "field_omega0_deg_s", "cocontraction_pct_mvc", "feedback",
-               "trials", "seed")
+               "trials", "seed", "window_s")
 FLEX_INPUTS = FLEX_COMMON + ("speed_deg_s", "resistance_nm")
 SWEEP_INPUTS = FLEX_COMMON + ("speeds_deg_s", "resistances_nm")
 
@@ -212,6 +212,7 @@ def validate_isometric_inputs(inputs: dict) -> dict:
 def _validate_flex_common(inputs: dict) -> dict:
     out = {**OPTIONAL_INPUTS, **inputs}
     out["field_omega0_deg_s"] = _num("field_omega0_deg_s", out["field_omega0_deg_s"], lo=0.0, lo_open=True)
+    out["window_s"] = _num("window_s", out["window_s"], lo=0.1)
     out["amplitude_deg"] = _num("amplitude_deg", inputs["amplitude_deg"], lo=0.0, lo_open=True)
     out["start_deg"] = _num("start_deg", inputs["start_deg"])
     if inputs["field"] not in FIELDS:
@@ -520,18 +521,35 @@ def _plan(inputs: dict, speed: float) -> FlexionPlan:
     return FlexionPlan(speed_deg_s=speed, amplitude_deg=inputs["amplitude_deg"], start_deg=inputs["start_deg"])
 
 
-def _check_condition(model: Model, plan: FlexionPlan, fld: Field, trials: int) -> None:
-    """Every check a flexion condition needs before it runs (plan, field, memory,
-    what the muscles can carry), without running it."""
-    plan.validate(model.plant)
+def _check_condition(model: Model, plan: FlexionPlan, fld: Field, trials: int, window_s: float) -> None:
+    """Every check a flexion condition needs before it runs (plan, field, CV window,
+    memory, what the muscles can carry), without running it."""
+    plan.validate(model.plant, window_s)
     fld.validate()
     engine.check_memory(trials, plan.nsteps(model.plant.dt), model.params.pool.n_units, plan=True,
                         knob="lower trials, or the duration (amplitude / speed: a faster or shorter flexion)")
     build_inputs(model.params, model.plant, plan, fld)
 
 
+def _warn_untracked(per, plan, fld, log) -> None:
+    """One warning line when trials did not track (their CV of speed is null)."""
+    bad = sum(t["cv_speed_pct"] is None for t in per)
+    if bad:
+        from .movement import TRACKING_MIN_FRAC
+
+        msg = (f"warning: {bad} of {len(per)} trial(s) at {plan.speed_deg_s:g} deg/s ({fld.kind} {fld.level:g}) did "
+               f"not track: mean speed below {100 * TRACKING_MIN_FRAC:.0f} % of the target over the window; their "
+               f"CV of speed is null")
+        if log:
+            log(msg)
+        else:
+            import warnings
+
+            warnings.warn(msg, stacklevel=3)
+
+
 def _flex_out(inputs, plan, fld, ctl, results, per) -> dict:
-    return {"scenario": "flex", "seed": inputs["seed"], "trials": inputs["trials"],
+    return {"scenario": "flex", "seed": inputs["seed"], "trials": inputs["trials"], "window_s": inputs["window_s"],
             "speed_deg_s": plan.speed_deg_s, "amplitude_deg": plan.amplitude_deg, "start_deg": plan.start_deg,
             "resistance_nm": fld.level, "field": fld.kind, "feedback": ctl.feedback,
             "cocontraction_pct_mvc": ctl.cocontraction_pct_mvc, "duration_s": plan.duration_s,
@@ -554,33 +572,38 @@ def _field(inputs: dict, level: float) -> Field:
 def flexion(model: Model | None = None, *, speed_deg_s: float = 5.0, amplitude_deg: float = 40.0,
             start_deg: float = 40.0, field: Field | str = DEFAULT_FIELD, resistance_nm: float | None = None,
             cocontraction_pct_mvc: float | None = None, feedback: bool | None = None, trials: int = 10,
-            seed: int = 0, detail_trial: int = -1, progress=None) -> FlexionResult:
+            seed: int = 0, detail_trial: int = -1, window_s: float = DEFAULT_WINDOW_S, progress=None,
+            log=None) -> FlexionResult:
     """One slow-flexion condition: start_deg -> start_deg + amplitude_deg at
     speed_deg_s (minimum-jerk ramps of 0.5 s, holds of 0.5 and 1.5 s) against a
     resistive field (``Field(kind, level)``, or a kind and resistance_nm), under the
     model's controller (cocontraction_pct_mvc / feedback override it).  Trial j
     draws the noise of trial j of every other condition (common random numbers).
-    progress: True for a bar on stderr, or a callable(fraction)."""
+    window_s: the CV window, the last window_s of the constant-speed phase (a plan
+    whose constant phase is shorter is refused, naming the amplitude it needs).
+    progress: True for a bar on stderr, or a callable(fraction); log: a callable
+    for warning lines (default: warnings to stderr)."""
     model = _model(model)
     kind, level, omega0 = _field_args(field, resistance_nm)
     inputs = validate_flex_inputs({"amplitude_deg": amplitude_deg, "start_deg": start_deg, "field": kind,
                                    "field_omega0_deg_s": omega0,
                                    "cocontraction_pct_mvc": cocontraction_pct_mvc, "feedback": feedback,
                                    "trials": trials, "seed": seed, "speed_deg_s": speed_deg_s,
-                                   "resistance_nm": level})
+                                   "resistance_nm": level, "window_s": window_s})
     if not (isinstance(detail_trial, int) and -1 <= detail_trial < inputs["trials"]):
         raise bad_value("detail_trial", detail_trial, f"must be < {inputs['trials']} (the run's number of trials), or -1 for none")
     run_model = _controller_model(model, inputs["cocontraction_pct_mvc"], inputs["feedback"])
     plan, fld = _plan(inputs, inputs["speed_deg_s"]), _field(inputs, inputs["resistance_nm"])
-    _check_condition(run_model, plan, fld, inputs["trials"])
+    _check_condition(run_model, plan, fld, inputs["trials"], inputs["window_s"])
     bar = _Progress(progress, plan.duration_s, f"flex {plan.speed_deg_s:g} deg/s")
     t0 = time.perf_counter()
     try:
         r, per, res = run_flexion(run_model.params, run_model.plant, plan, fld, trials=inputs["trials"],
-                                  seed=inputs["seed"], detail_trial=detail_trial,
+                                  seed=inputs["seed"], detail_trial=detail_trial, window_s=inputs["window_s"],
                                   progress=lambda f: bar.to(f * plan.duration_s))
     finally:
         bar.close()
+    _warn_untracked(per, plan, fld, log)
     out = _flex_out(inputs, plan, fld, run_model.params.controller, r, per)
     out["wall_time_s"] = time.perf_counter() - t0
     out.update(inputs=inputs, **_meta(model))
@@ -590,7 +613,8 @@ def flexion(model: Model | None = None, *, speed_deg_s: float = 5.0, amplitude_d
 def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0.5, 1.0, 2.0, 4.0),
           field: str | Field = DEFAULT_FIELD, amplitude_deg: float = 40.0, start_deg: float = 40.0,
           cocontraction_pct_mvc: float | None = None, feedback: bool | None = None, trials: int = 10,
-          seed: int = 0, record=None, conditions=None, progress=None, log=None) -> SweepResult:
+          seed: int = 0, record=None, conditions=None, window_s: float = DEFAULT_WINDOW_S, progress=None,
+          log=None) -> SweepResult:
     """Slow flexion over speeds (deg/s) x resistances (field level), each condition
     exactly as :func:`flexion` runs it (so a cell equals the same flexion, bit for
     bit).  Every condition is checked before the first runs.  Ctrl-C or SIGTERM
@@ -608,7 +632,7 @@ def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0
     else:
         kind, omega0 = field, OPTIONAL_INPUTS["field_omega0_deg_s"]
     inputs = validate_sweep_inputs({"amplitude_deg": amplitude_deg, "start_deg": start_deg, "field": kind,
-                                    "field_omega0_deg_s": omega0,
+                                    "field_omega0_deg_s": omega0, "window_s": window_s,
                                     "cocontraction_pct_mvc": cocontraction_pct_mvc, "feedback": feedback,
                                     "trials": trials, "seed": seed, "speeds_deg_s": list(speeds) if not
                                     isinstance(speeds, (int, float)) else speeds,
@@ -623,7 +647,7 @@ def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0
     run_model = _controller_model(model, inputs["cocontraction_pct_mvc"], inputs["feedback"])
     parts = {c: (_plan(inputs, c[0]), _field(inputs, c[1])) for c in conds}
     for c, (plan, fld) in parts.items():
-        _check_condition(run_model, plan, fld, inputs["trials"])
+        _check_condition(run_model, plan, fld, inputs["trials"], inputs["window_s"])
     total = sum(p.duration_s for p, _ in parts.values())
     bar = _Progress(progress, total, f"sweep ({len(conds)} conditions)")
     done_sim = 0.0
@@ -634,8 +658,9 @@ def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0
             plan, fld = parts[c]
             keep = record is not None and c == record
             r, per, res = run_flexion(run_model.params, run_model.plant, plan, fld, trials=inputs["trials"],
-                                      seed=inputs["seed"], detail_trial=0 if keep else -1,
+                                      seed=inputs["seed"], detail_trial=0 if keep else -1, window_s=inputs["window_s"],
                                       progress=lambda f, d=done_sim, p=plan: bar.to(d + f * p.duration_s))
+            _warn_untracked(per, plan, fld, log)
             if keep:
                 kept = res
             results.append({"speed_deg_s": c[0], "resistance_nm": c[1], "results": r})
@@ -655,7 +680,8 @@ def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0
     out = {"scenario": "sweep", "seed": inputs["seed"], "trials": inputs["trials"], "speeds_deg_s": speeds,
            "resistances_nm": levels, "field": inputs["field"], "feedback": ctl.feedback,
            "amplitude_deg": inputs["amplitude_deg"], "start_deg": inputs["start_deg"],
-           "cocontraction_pct_mvc": ctl.cocontraction_pct_mvc, "partial": interrupted is not None,
+           "cocontraction_pct_mvc": ctl.cocontraction_pct_mvc, "window_s": inputs["window_s"],
+           "partial": interrupted is not None,
            "conditions": results, "wall_time_s": time.perf_counter() - t0}
     out.update(inputs=inputs, **_meta(model))
     return SweepResult(run=out, model=model, raw=kept, condition_trials=per_trials,
@@ -778,7 +804,7 @@ def _replay_flex(model, old):
     return flexion(model, speed_deg_s=i["speed_deg_s"], amplitude_deg=i["amplitude_deg"], start_deg=i["start_deg"],
                    field=Field(i["field"], i["resistance_nm"], omega0_deg_s=i["field_omega0_deg_s"]),
                    cocontraction_pct_mvc=i["cocontraction_pct_mvc"],
-                   feedback=i["feedback"], trials=i["trials"], seed=i["seed"])
+                   feedback=i["feedback"], trials=i["trials"], seed=i["seed"], window_s=i["window_s"])
 
 
 def _replay_sweep(model, old):
@@ -793,7 +819,7 @@ def _replay_sweep(model, old):
                  field=Field(i["field"], 0.0, omega0_deg_s=i["field_omega0_deg_s"]),
                  amplitude_deg=i["amplitude_deg"], start_deg=i["start_deg"],
                  cocontraction_pct_mvc=i["cocontraction_pct_mvc"], feedback=i["feedback"], trials=i["trials"],
-                 seed=i["seed"], conditions=conds)
+                 seed=i["seed"], conditions=conds, window_s=i["window_s"])
 
 
 _RUNNERS = {"isometric": _replay_isometric, "flex": _replay_flex, "sweep": _replay_sweep}

@@ -58,7 +58,7 @@ FLEX_KEYS = {"cv_speed_pct", "mean_speed_deg_s", "speed_peaks_per_s", "sparc", "
 
 
 def test_flex_and_sweep_json_shape(tmp_path):
-    p = run_cli("flex", "--speed", "10", "--amplitude", "20", "--trials", "2", "--json", "f.json", cwd=tmp_path)
+    p = run_cli("flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "2", "--json", "f.json", cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     d = json.loads((tmp_path / "f.json").read_text())
     assert d["scenario"] == "flex" and d["trials"] == 2 and d["speed_deg_s"] == 10.0
@@ -67,7 +67,7 @@ def test_flex_and_sweep_json_shape(tmp_path):
     assert set(d["results"]) >= FLEX_KEYS
     assert all(set(v) == {"mean", "sd"} for v in d["results"].values())
     assert len(d["per_trial"]) == 2
-    p = run_cli("sweep", "--speeds", "10", "--resistances", "0,1", "--amplitude", "20", "--trials", "2",
+    p = run_cli("sweep", "--speeds", "10", "--resistances", "0,1", "--amplitude", "20", "--window", "1", "--trials", "2",
                 "--json", "s.json", "--plot", "s.png", cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     assert "left" in p.stderr  # progress with time left
@@ -99,8 +99,8 @@ def test_rrd_flags_write_verified_recordings(tmp_path):
     runs = {
         "iso.rrd": ["isometric", "--excitation", "10", "--trials", "2", "--duration", "0.5", "--discard", "0.1",
                     "--trial", "1", "--detail", "summary"],
-        "flex.rrd": ["flex", "--speed", "10", "--amplitude", "20", "--trials", "1"],
-        "sweep.rrd": ["sweep", "--speeds", "10", "--resistances", "0,1", "--amplitude", "20", "--trials", "1",
+        "flex.rrd": ["flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "1"],
+        "sweep.rrd": ["sweep", "--speeds", "10", "--resistances", "0,1", "--amplitude", "20", "--window", "1", "--trials", "1",
                       "--rrd-condition", "10,1"],
     }
     for name, args in runs.items():

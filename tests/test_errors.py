@@ -73,6 +73,7 @@ CASES = [
     (["flex", "--start", "120", "--amplitude", "40"], "leaves the joint range"),
     (["flex", "--start", "-10"], "outside the joint range"),
     (["flex", "--speed", "20", "--amplitude", "15"], "at constant speed; at least 1 s is needed"),
+    (["flex", "--speed", "10", "--amplitude", "30"], "shorter than the 3 s CV window; it needs amplitude >= 35 deg"),
     (["flex", "--field", "spring"], "invalid choice: 'spring'"),
     (["flex", "--resistance", "-1"], "must be >= 0"),
     (["flex", "--cocontraction", "100"], "must be < 100"),

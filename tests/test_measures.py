@@ -46,3 +46,17 @@ def test_peaks_counted():
     v = 5 + np.sin(2 * np.pi * 3.0 * t - np.pi / 2)  # starts at a minimum: 15 whole maxima
     assert M.peaks_per_s(v, fs) == pytest.approx(15 / 5.0)
     assert M.peaks_per_s(np.full(1000, 2.0), fs) == 0.0
+
+
+def test_peaks_count_only_prominent_ones():
+    """Three submovements (dips to half the target speed, peaks at 0.5, 1.5, 2.5 s) on
+    a 5 deg/s movement with a 0.2 deg/s ripple at 8 Hz (its peaks rise ~0.4 deg/s
+    above their troughs): the 10 %-of-target prominence rule (0.5 deg/s) counts the
+    three; every local maximum counts the ripple's too."""
+    from neuroelbow.measures import PEAK_PROMINENCE_FRAC, peaks_per_s
+
+    fs, target = 1000.0, 5.0
+    t = np.arange(0, 3.0, 1 / fs)
+    v = target * (0.75 + 0.25 * np.cos(2 * np.pi * (t - 0.5))) + 0.2 * np.sin(2 * np.pi * 8 * t + 0.3)
+    assert peaks_per_s(v, fs, prominence=PEAK_PROMINENCE_FRAC * target) == pytest.approx(3 / 3.0)
+    assert peaks_per_s(v, fs) >= 5 * 3 / 3.0

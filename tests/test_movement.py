@@ -85,7 +85,7 @@ def test_field_torques_follow_their_formulas(model, kind, level):
 
     import neuroelbow as ne
 
-    fx = ne.flexion(model, speed_deg_s=10, amplitude_deg=30, field=ne.Field(kind, level), trials=1, seed=0)
+    fx = ne.flexion(model, speed_deg_s=10, amplitude_deg=40, field=ne.Field(kind, level), trials=1, seed=0)
     om = fx.raw.channel("velocity_rad_s")[0]
     tres = fx.raw.channel("resistive_torque_nm")[0]
     want = {"load": -level + 0 * om, "coulomb": -level * np.tanh(om / math.radians(1.0)),

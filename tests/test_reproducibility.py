@@ -20,7 +20,7 @@ def cli(*args, cwd):
 
 @pytest.mark.parametrize("args", [
     ["isometric", "--target-mvc", "5", "--trials", "2", "--duration", "1", "--discard", "0.5", "--seed", "4"],
-    ["flex", "--speed", "10", "--amplitude", "20", "--trials", "2", "--resistance", "0.5", "--seed", "3"],
+    ["flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "2", "--resistance", "0.5", "--seed", "3"],
 ])
 def test_replay_from_own_json_is_identical(tmp_path, args):
     (tmp_path / "p.toml").write_text("[muscle]\ntau_act_s = 0.07\n[pool]\nisi_cv = 0.15\n")
@@ -45,7 +45,7 @@ def test_replay_from_own_json_is_identical(tmp_path, args):
 
 
 def test_replay_detects_a_changed_number(tmp_path):
-    p = cli("flex", "--speed", "10", "--amplitude", "20", "--trials", "1", "--json", "run.json", cwd=tmp_path)
+    p = cli("flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "1", "--json", "run.json", cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     d = json.loads((tmp_path / "run.json").read_text())
     d["results"]["cv_speed_pct"]["mean"] += 1e-9
@@ -61,7 +61,7 @@ def test_interrupted_sweep_keeps_finished_conditions(tmp_path, sig, status):
     no temporary file is left, and the exit status says which signal."""
     env = dict(os.environ, RERUN_ANALYTICS="false")
     proc = subprocess.Popen([sys.executable, "-m", "neuroelbow.cli", "sweep", "--speeds", "10",
-                             "--resistances", "0,0.5,1,2,4,8,16,32", "--amplitude", "20", "--trials", "2",
+                             "--resistances", "0,0.5,1,2,4,8,16,32", "--amplitude", "20", "--window", "1", "--trials", "2",
                              "--json", "s.json", "--rrd", "s.rrd"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300

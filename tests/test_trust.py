@@ -123,7 +123,7 @@ def _file_size_limit(n):
 
 
 @pytest.mark.parametrize("args, limit, needle", [
-    (["flex", "--speed", "10", "--amplitude", "20", "--trials", "1", "--rrd", "x.rrd"], 300_000,
+    (["flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "1", "--rrd", "x.rrd"], 300_000,
      "cannot write --rrd 'x.rrd'"),
     (["isometric", "--excitation", "5", "--trials", "1", "--duration", "0.2", "--discard", "0", "--json",
       "x.json"], 1000, "cannot write --json 'x.json'"),
@@ -143,7 +143,7 @@ def test_non_finite_result_is_one_line(tmp_path, monkeypatch, capsys):
     from neuroelbow import measures
 
     monkeypatch.setattr(measures, "cv_pct", lambda x: float("nan"))
-    rc = C.main(["flex", "--speed", "10", "--amplitude", "20", "--trials", "1", "--json", str(tmp_path / "f.json")])
+    rc = C.main(["flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "1", "--json", str(tmp_path / "f.json")])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and err[-1].startswith("neuroelbow: error: refusing to write a non-finite number")
     assert not (tmp_path / "f.json").exists()
@@ -188,7 +188,7 @@ def test_sd_across_one_trial_is_null(model):
 
 # --- 13: replay -----------------------------------------------------------------------------------
 def test_replay_partial_sweep_and_version_note(tmp_path, model):
-    sw = ne.sweep(model, speeds=[10.0, 20.0], resistances=[0.5], amplitude_deg=30, trials=1, seed=3)
+    sw = ne.sweep(model, speeds=[10.0, 20.0], resistances=[0.5], amplitude_deg=30, trials=1, seed=3, window_s=1.0)
     d = json.loads(json.dumps(sw.run))
     d["partial"] = True  # as an interrupted sweep writes it: the finished conditions only
     d["conditions"] = d["conditions"][:1]
@@ -218,7 +218,7 @@ def test_trial_j_shares_its_noise_across_conditions_but_not_with_the_mvc_stream(
 
 
 def test_a_flexion_equals_the_same_cell_of_any_sweep(model):
-    kw = dict(amplitude_deg=30, trials=2, seed=5)
+    kw = dict(amplitude_deg=30, trials=2, seed=5, window_s=1.0)
     fx = ne.flexion(model, speed_deg_s=10, field=ne.Field("viscous", 0.5), **kw)
     sw = ne.sweep(model, speeds=[20.0, 10.0], resistances=[0.0, 0.5], field="viscous", **kw)
     cell = next(c for c in sw.run["conditions"] if (c["speed_deg_s"], c["resistance_nm"]) == (10.0, 0.5))
@@ -247,7 +247,7 @@ def test_json_records_the_mjcf_and_replays_from_anywhere(tmp_path, model):
     a, b = tmp_path / "a", tmp_path / "b"
     a.mkdir(), b.mkdir()
     shutil.copy(default_mjcf_path(), a / "arm.xml")
-    p = cli("flex", "--speed", "10", "--amplitude", "20", "--trials", "1", "--mjcf", "arm.xml", "--json", "r.json",
+    p = cli("flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "1", "--mjcf", "arm.xml", "--json", "r.json",
             cwd=a)
     assert p.returncode == 0, p.stderr
     d = json.loads((a / "r.json").read_text())
@@ -269,8 +269,11 @@ def test_plant_and_params_cannot_disagree(model):
 
 
 def test_the_controller_comes_from_the_parameters(model):
-    kw = dict(speed_deg_s=10, amplitude_deg=20, trials=1, seed=1)
+    said = []
+    kw = dict(speed_deg_s=10, amplitude_deg=20, trials=1, seed=1, window_s=1.0, log=said.append)
     off = ne.flexion(model.replace(controller={"feedback": False}), **kw)
+    # the static feed-forward alone does not move the arm at 10 deg/s: its CV is null, said in one line
+    assert off.run["results"]["cv_speed_pct"]["mean"] is None and len(said) == 1 and "did not track" in said[0]
     assert off.run["feedback"] is False
     assert off.run["results"] == ne.flexion(model, feedback=False, **kw).run["results"]
     assert off.run["results"] != ne.flexion(model, **kw).run["results"]

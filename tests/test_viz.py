@@ -95,7 +95,7 @@ def iso_run(model):
 
 @pytest.fixture(scope="module")
 def flex_run(model):
-    fx = ne.flexion(model, speed_deg_s=10, amplitude_deg=20, field=ne.Field("load", 1.0), trials=2, seed=0,
+    fx = ne.flexion(model, speed_deg_s=10, amplitude_deg=20, field=ne.Field("load", 1.0), trials=2, seed=0, window_s=1.0,
                     detail_trial=0)
     return fx.plan, fx.run, fx.raw
 
@@ -420,7 +420,7 @@ def test_logging_cost_vs_simulation_20s_flexion(model, params, plant, tmp_path, 
     """Measured and printed, not asserted: logging a 20 s flexion at full detail vs
     simulating it (one trial, this machine)."""
     kw = dict(field=ne.Field("load", 1.0), trials=1, seed=0, detail_trial=0)
-    ne.flexion(model, speed_deg_s=10, amplitude_deg=20, **kw)  # warm (JIT, caches)
+    ne.flexion(model, speed_deg_s=10, amplitude_deg=20, window_s=1.0, **kw)  # warm (JIT, caches)
     t0 = time.perf_counter()
     fx = ne.flexion(model, start_deg=30, amplitude_deg=90, speed_deg_s=90 / 17.5, **kw)  # 20.0 s
     sim = time.perf_counter() - t0

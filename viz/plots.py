@@ -6,6 +6,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 
 from neuroelbow.io import atomic_output  # noqa: E402
 from neuroelbow.isometric import MORITZ_2005_CV  # noqa: E402
@@ -61,13 +62,16 @@ def plot_sweep(result: dict, path) -> None:
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     for s in result["speeds_deg_s"]:
         cs = [c for c in result["conditions"] if c["speed_deg_s"] == s]
-        ax.errorbar([c["resistance_nm"] for c in cs], [c["results"]["cv_speed_pct"]["mean"] for c in cs],
+        ax.errorbar([c["resistance_nm"] for c in cs],
+                    [np.nan if c["results"]["cv_speed_pct"]["mean"] is None else c["results"]["cv_speed_pct"]["mean"]
+                     for c in cs],
                     yerr=_err([c["results"]["cv_speed_pct"]["sd"] for c in cs]), fmt="o-", capsize=3,
                     label=f"{s:g} deg/s")
     unit = "N m s/rad" if result["field"] == "viscous" else "N m"
     ax.set_xlabel(f"resistance ({result['field']} field, {unit})")
     ax.set_ylabel("CV of speed (%)")
-    ax.set_title(f"Speed variability, last 3 s at constant speed ({result['trials']} trials each)")
+    ax.set_title(f"Speed variability, last {result.get('window_s', 3.0):g} s at constant speed "
+                 f"({result['trials']} trials each)")
     ax.grid(alpha=0.3)
     ax.set_ylim(bottom=0)
     ax.legend(title="target speed")
