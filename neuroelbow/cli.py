@@ -180,6 +180,7 @@ def cmd_isometric(args) -> int:
 
 def _flex_kwargs(args) -> dict:
     return dict(amplitude_deg=args.amplitude, start_deg=args.start, field=args.field, window_s=args.window,
+                attribution=args.attribution,
                 cocontraction_pct_mvc=args.cocontraction, feedback=args.feedback, trials=args.trials, seed=args.seed,
                 log=_log)
 
@@ -408,6 +409,9 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--feedback", type=on_off, help="delayed feedback on|off (default: controller.feedback = on)")
         sp.add_argument("--window", default=3.0, type=number,
                         help="CV window in s: the last WINDOW s of the constant-speed phase (default 3)")
+        sp.add_argument("--attribution", action="store_true",
+                        help="also run each condition, same seeds, without discharge noise, as Hill-only "
+                             "muscles and with one muscle's noise only: where the speed variability comes from")
         sp.add_argument("--trials", default=10, type=integer, help="trials per condition (default 10)")
         sp.add_argument("--seed", default=0, type=integer, help="the run's seed (default 0)")
         sp.add_argument("--json", help="write results as JSON here")

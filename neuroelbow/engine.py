@@ -173,12 +173,17 @@ class RunResult:
 
 def run(params: ModelParams, plant: Plant, keys: np.ndarray, nsteps: int, *,
         excitation: np.ndarray | None = None, movement: MovementInputs | None = None,
-        detail_trial: int = -1, progress=None, chunk_steps: int = 1000) -> RunResult:
+        detail_trial: int = -1, progress=None, chunk_steps: int = 1000,
+        isi_cv=None, rate_mode=(False, False)) -> RunResult:
     """Run T = len(keys) trials for nsteps of the plant's dt.
 
     Isometric (the joint held by MuJoCo's `hold` constraint) when excitation (T, 2)
     is given; moving under the movement controller when movement is given.
-    progress, if given, is called with the fraction done after each chunk."""
+    progress, if given, is called with the fraction done after each chunk.
+    isi_cv: (flexor, extensor) ISI CVs (default: pool.isi_cv for both), e.g. (0.2, 0)
+    to leave only the flexor's discharge noise; rate_mode: per muscle, no discharges
+    at all, each unit stimulated continuously at its noise-free mean rate (a
+    Hill-only muscle).  Both serve the variance attribution (movement.ATTRIBUTION)."""
     if (excitation is None) == (movement is None):
         raise ValueError("give exactly one of excitation (isometric) or movement")
     if plant.plant_params != params.plant:
@@ -207,7 +212,11 @@ def run(params: ModelParams, plant: Plant, keys: np.ndarray, nsteps: int, *,
     control = K.conform(control)
     lmtc0 = np.array([lref - r_f * (theta0 - theta_ref), lref + r_e * (theta0 - theta_ref)])
     st, (rte, fmax, kse), mp = build_state(params, keys, e_init, np.broadcast_to(lmtc0, (T, 2)))
-    muscles = K.conform(K.MuscleIn(rte=rte, fmax=fmax, kse=kse, keys=keys, mp=mp))
+    cvs = np.full(2, params.pool.isi_cv) if isi_cv is None else np.asarray(isi_cv, float).reshape(2)
+    if not (np.all(np.isfinite(cvs)) and np.all((cvs >= 0) & (cvs <= 0.5))):
+        raise ValueError(f"isi_cv={isi_cv!r} must be two CVs in [0, 0.5]")
+    muscles = K.conform(K.MuscleIn(rte=rte, fmax=fmax, kse=kse, keys=keys, mp=mp, isi_cv=cvs,
+                                   rate_mode=np.asarray(rate_mode, dtype=np.uint8).reshape(2)))
     trials = plant.make_trials(T, isometric=isometric, theta0_rad=theta0)
     lo, hi = plant.range_rad
     margin = math.radians(5.0)  # the soft joint limit may be pressed a little; beyond this is a fault

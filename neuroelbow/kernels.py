@@ -170,6 +170,8 @@ class MuscleIn(NamedTuple):
     kse: np.ndarray  # (M, U) tendon stiffness (N/m^2)
     keys: np.ndarray  # (T, M, U) uint64 random-stream keys
     mp: np.ndarray  # (NPARAM,) scalar constants, indexed by P_*
+    isi_cv: np.ndarray  # (M,) each muscle's ISI CV (pool.isi_cv, or 0 to silence one muscle's noise)
+    rate_mode: np.ndarray  # (M,) uint8: 1 = no discharges, each unit held at its mean stimulation
 
 
 class UnitState(NamedTuple):
@@ -393,7 +395,7 @@ def muscles_step_trial(i, t, dt, e, lmtc, mus, st, force):
     rte, fmax, kse, keys, mp = mus.rte, mus.fmax, mus.kse, mus.keys, mus.mp
     n, tn, c, out_s = st.n, st.tn, st.c, st.out_s
     g, l, out_f, out_q = st.g, st.l, st.out_f, st.out_q
-    gain, mfr, frmax, cv, refr = mp[P_GAIN], mp[P_MFR], mp[P_FRMAX], mp[P_CV], mp[P_REFR]
+    gain, mfr, frmax, refr = mp[P_GAIN], mp[P_MFR], mp[P_FRMAX], mp[P_REFR]
     slack, cmax, t_act, t_rel = mp[P_SLACK], mp[P_C], mp[P_TAU_ACT], mp[P_TAU_REL]
     t_end = t + dt
     nu = rte.shape[1]
@@ -401,10 +403,19 @@ def muscles_step_trial(i, t, dt, e, lmtc, mus, st, force):
         em = e[m]
         lm = lmtc[m]
         rv, kv, nv, tv, cnt, sv = rte[m], keys[i, m], n[i, m], tn[i, m], c[i, m], out_s[i, m]
+        cv = mus.isi_cv[m]
+        rate = mus.rate_mode[m] != 0
         for u in range(nu):
             spiked = 0
             r = rv[u]
-            if em >= r:
+            if rate:  # a Hill-only muscle: continuous stimulation at the noise-free mean rate
+                if em >= r:
+                    nv[u] = 0.5 * min(gain * (em - r) + mfr, frmax) / frmax
+                    tv[u] = t_end
+                else:
+                    tv[u] = np.inf
+                    nv[u] = 0.0
+            elif em >= r:
                 tnu = tv[u]
                 if tnu < t_end or tnu == np.inf:
                     fr = min(gain * (em - r) + mfr, frmax)
@@ -455,7 +466,7 @@ def step_muscles(t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn, c,
     e, lmtc, force: (T, M); keys, g (gamma, mol/l), l (lce, m), n (nFR), tn (next
     discharge time, s; inf = not recruited), c (draw counter, uint64),
     out_f (tendon force, N), out_q (active state), out_s (discharged, uint8): (T, M, U)."""
-    mus = MuscleIn(rte, fmax, kse, keys, mp)
+    mus = MuscleIn(rte, fmax, kse, keys, mp, np.full(rte.shape[0], mp[P_CV]), np.zeros(rte.shape[0], np.uint8))
     st = UnitState(g, l, n, tn, c, out_f, out_q, out_s)
     for i in prange(e.shape[0]):
         muscles_step_trial(i, t, dt, e[i], lmtc[i], mus, st, force[i])

@@ -339,16 +339,69 @@ def trial_measures(res: engine.RunResult, plan: FlexionPlan, mvc_n: float,
     return out
 
 
+def speed_windows(res: engine.RunResult, plan: FlexionPlan, window_s: float = DEFAULT_WINDOW_S) -> np.ndarray:
+    """(T, n) the 20 Hz-filtered speed (deg/s) of every trial over the CV window:
+    the last window_s of the constant-speed phase (as trial_measures uses it)."""
+    fs = 1.0 / res.dt
+    _, c1 = plan.constant_window()
+    k0, k1 = int(round((c1 - window_s) * fs)), int(round(c1 * fs))
+    vel = np.degrees(res.channel("velocity_rad_s"))
+    return np.stack([M.lowpass_speed(vel[i], fs)[k0:k1] for i in range(vel.shape[0])])
+
+
+# The variance attribution's variants, each run with the full run's seeds (so trial j
+# of every variant shares its first-discharge phases and, where it has them, its ISI
+# draws): discharge noise off in both muscles; no discharges at all (each unit held
+# at its noise-free mean stimulation: a Hill-only muscle, the comparison of Selen et
+# al. 2005); discharge noise in one muscle only.  Values: engine.run's isi_cv (None =
+# pool.isi_cv) and rate_mode per (flexor, extensor).
+ATTRIBUTION = {
+    "no_isi_noise": dict(isi_cv=(0.0, 0.0)),
+    "rate_mode": dict(isi_cv=(0.0, 0.0), rate_mode=(True, True)),
+    "flexor_noise_only": dict(isi_cv=("cv", 0.0)),
+    "extensor_noise_only": dict(isi_cv=(0.0, "cv")),
+}
+
+
+def attribution(params, plant, mv, keys, nsteps, plan, window_s, full_res) -> dict:
+    """Where the speed variability comes from: the condition re-run, with the same
+    seeds, as each ATTRIBUTION variant.  Returns {"cv_speed_pct": {variant: {mean,
+    sd}} (with "full"), "noise_share_of_speed_variance": {mean, sd}}, where the
+    share is 1 - mean var(no_isi_noise) / mean var(full) over the trials (the
+    fraction of the speed's variance in the window that discharge noise adds) and
+    its SD is that of 1 - var(no_isi_noise)_j / var(full)_j across trial pairs j.
+    It can be negative, where noise breaks up a larger deterministic oscillation."""
+    cv = params.pool.isi_cv
+
+    def cvs(win):
+        return M.mean_sd([M.cv_pct(w) if w.mean() >= TRACKING_MIN_FRAC * plan.speed_deg_s else None for w in win])
+
+    full = speed_windows(full_res, plan, window_s)
+    out = {"full": cvs(full)}
+    var = {"full": full.var(axis=1)}
+    for name, kw in ATTRIBUTION.items():
+        kw = {k: tuple(cv if x == "cv" else x for x in v) for k, v in kw.items()}
+        res = engine.run(params, plant, keys, nsteps, movement=mv, **kw)
+        win = speed_windows(res, plan, window_s)
+        out[name] = cvs(win)
+        var[name] = win.var(axis=1)
+    share_j = 1.0 - var["no_isi_noise"] / var["full"]
+    share = {"mean": float(1.0 - var["no_isi_noise"].mean() / var["full"].mean()),
+             "sd": float(share_j.std(ddof=1)) if share_j.size > 1 else None}
+    return {"cv_speed_pct": out, "noise_share_of_speed_variance": share}
+
+
 def summarize(per_trial: list[dict]) -> dict:
     return {k: M.mean_sd([t[k] for t in per_trial]) for k in MEASURE_KEYS}
 
 
 def run_flexion(params: ModelParams, plant: Plant, plan: FlexionPlan, field: Field, *,
                 trials: int, seed: int, detail_trial: int = -1, progress=None,
-                window_s: float = DEFAULT_WINDOW_S):
+                window_s: float = DEFAULT_WINDOW_S, attribute: bool = False):
     """Run one flexion condition with params.controller; returns (results dict,
     per-trial list, RunResult).  Trial j draws from (seed, STREAM_FLEX, j), whatever
-    the condition: every condition of a sweep shares its random numbers."""
+    the condition: every condition of a sweep shares its random numbers.
+    attribute: also run the variance attribution (results["attribution"])."""
     plan.validate(plant, window_s)
     field.validate()
     if not isinstance(trials, int) or isinstance(trials, bool) or trials < 1:
@@ -359,7 +412,10 @@ def run_flexion(params: ModelParams, plant: Plant, plan: FlexionPlan, field: Fie
     keys = engine.trial_keys(seed, engine.STREAM_FLEX, np.arange(trials), 2, params.pool.n_units)
     res = engine.run(params, plant, keys, nsteps, movement=mv, detail_trial=detail_trial, progress=progress)
     per = trial_measures(res, plan, fmax_static, window_s)
-    return summarize(per), per, res
+    results = summarize(per)
+    if attribute:
+        results["attribution"] = attribution(params, plant, mv, keys, nsteps, plan, window_s, res)
+    return results, per, res
 
 
 def realtime_flexion_inputs():

@@ -48,6 +48,17 @@ def _flex_row(speed, res_nm, field, r) -> str:
             f"{r['mean_flexor_force_n']['mean']:8.1f} {r['mean_flexor_mvc_pct']['mean']:6.2f}")
 
 
+def _attribution_lines(label: str, r: dict) -> list[str]:
+    att = r.get("attribution")
+    if not att:
+        return []
+    cv = att["cv_speed_pct"]
+    share = att["noise_share_of_speed_variance"]
+    parts = ", ".join(f"{k} {'n/a' if v['mean'] is None else format(v['mean'], '.1f')}" for k, v in cv.items())
+    return [f"  {label} CV of speed (%) by source: {parts}; discharge noise makes "
+            f"{100 * share['mean']:.0f} % of the speed variance (SD across trials {_sd(share['sd'] and 100 * share['sd'], '.0f')} %)"]
+
+
 def flex_table(run: dict) -> str:
     if run["scenario"] == "flex":
         head = (f"slow flexion: {run['start_deg']:g} -> {run['start_deg'] + run['amplitude_deg']:g} deg at "
@@ -56,9 +67,11 @@ def flex_table(run: dict) -> str:
                 f"{run['cocontraction_pct_mvc']:g} %MVC; measures over the last {run.get('window_s', 3.0):g} s at "
                 f"constant speed")
         return "\n".join([head, FLEX_HEADER, _flex_row(run["speed_deg_s"], run["resistance_nm"], run["field"],
-                                                       run["results"])])
-    rows = [FLEX_HEADER] + [_flex_row(c["speed_deg_s"], c["resistance_nm"], run["field"], c["results"])
-                            for c in run["conditions"]]
+                                                       run["results"])] + _attribution_lines("", run["results"]))
+    rows = [FLEX_HEADER]
+    for c in run["conditions"]:
+        rows.append(_flex_row(c["speed_deg_s"], c["resistance_nm"], run["field"], c["results"]))
+        rows += _attribution_lines(f"{c['speed_deg_s']:g} deg/s, {c['resistance_nm']:g}:", c["results"])
     if run.get("partial"):
         rows.append(f"(partial: {len(run['conditions'])} finished condition(s))")
     return "\n".join(rows)

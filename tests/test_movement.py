@@ -96,3 +96,23 @@ def test_field_torques_follow_their_formulas(model, kind, level):
     h = 1e-6
     slope = (f.torque(w + h) - f.torque(w - h)) / (2 * h)
     np.testing.assert_allclose(f.damping_nms_per_rad(w), -slope, rtol=1e-6, atol=1e-9)
+
+
+def test_attribution_variants_are_the_runs_they_name(model):
+    """no_isi_noise is exactly a run with pool.isi_cv = 0 (same seeds), and where the
+    model has no discharge noise at all the noise's share is exactly 0."""
+    import neuroelbow as ne
+
+    kw = dict(speed_deg_s=10, amplitude_deg=40, trials=3, seed=4)
+    fx = ne.flexion(model, attribution=True, **kw)
+    att = fx.results["attribution"]
+    quiet = ne.flexion(model.replace(pool={"isi_cv": 0.0}), **kw)
+    assert att["cv_speed_pct"]["no_isi_noise"] == quiet.results["cv_speed_pct"]
+    assert att["cv_speed_pct"]["full"] == fx.results["cv_speed_pct"]
+    assert set(att["cv_speed_pct"]) == {"full", "no_isi_noise", "rate_mode", "flexor_noise_only", "extensor_noise_only"}
+    none = ne.flexion(model.replace(pool={"isi_cv": 0.0}), attribution=True, **kw).results["attribution"]
+    assert none["noise_share_of_speed_variance"] == {"mean": 0.0, "sd": 0.0}
+    assert none["cv_speed_pct"]["flexor_noise_only"] == none["cv_speed_pct"]["full"]
+    row = fx.summary[0]  # flattened for tables
+    assert row["cv_speed_pct_rate_mode"] == att["cv_speed_pct"]["rate_mode"]["mean"]
+    assert row["noise_share_of_speed_variance"] == att["noise_share_of_speed_variance"]["mean"]
