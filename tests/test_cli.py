@@ -7,6 +7,9 @@ import sys
 
 import pytest
 
+from neuroelbow.kernels import static_force
+from neuroelbow.params import ModelParams
+
 
 def run_cli(*args, cwd):
     env = dict(os.environ, RERUN_ANALYTICS="false")
@@ -30,6 +33,18 @@ def test_isometric_json_shape(tmp_path):
         for k in ("mean_force_n", "sd_force_n", "cv_force_pct", "joint_torque_nm"):
             assert set(lv[k]) >= {"mean", "sd"} and all(isinstance(v, float) for v in lv[k].values())
         assert isinstance(lv["mean_force_mvc_pct"], float)
+        # values, against independent facts: %MVC is the mean over the MVC; MuJoCo's
+        # joint torque is r (F_flexor - F_extensor) with the extensor at its resting
+        # force (E = 0: static, noise-free, so exact to the solver's 1e-12); the CV's
+        # mean exceeds SD/mean of the means only by the within-trial spread (> 0)
+        assert lv["mean_force_mvc_pct"] == pytest.approx(100 * lv["mean_force_n"]["mean"] / d["mvc_force_n"],
+                                                         rel=1e-12)
+        rest = float(static_force(0.0, 0.312, ModelParams()))
+        assert lv["joint_torque_nm"]["mean"] == pytest.approx(0.04 * (lv["mean_force_n"]["mean"] - rest), rel=1e-6)
+        assert lv["cv_force_pct"]["mean"] == pytest.approx(
+            100 * lv["sd_force_n"]["mean"] / lv["mean_force_n"]["mean"], rel=0.05)  # 3 trials, SDs within 5 %
+        assert 0 < lv["mean_force_n"]["sd"] < 0.05 * lv["mean_force_n"]["mean"]
+    assert d["levels"][1]["mean_force_n"]["mean"] > d["levels"][0]["mean_force_n"]["mean"] > rest
     assert (tmp_path / "fig.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -67,6 +82,17 @@ def test_flex_and_sweep_json_shape(tmp_path):
     assert set(d["results"]) >= FLEX_KEYS
     assert all(set(v) == {"mean", "sd"} for v in d["results"].values())
     assert len(d["per_trial"]) == 2
+    # each summary is the mean and sample SD of the per-trial values (statistics, not numpy)
+    import statistics
+
+    for k in FLEX_KEYS:
+        xs = [t[k] for t in d["per_trial"]]
+        assert d["results"][k]["mean"] == pytest.approx(statistics.fmean(xs), rel=1e-12, abs=1e-12)
+        assert d["results"][k]["sd"] == pytest.approx(statistics.stdev(xs), rel=1e-9, abs=1e-12)
+    for t in d["per_trial"]:  # %MVC against the noise-free static MVC (E = 100 at l_mtc_ref)
+        mvc = float(static_force(100.0, 0.312, ModelParams()))
+        assert t["mean_flexor_mvc_pct"] == pytest.approx(100 * t["mean_flexor_force_n"] / mvc, rel=1e-12)
+        assert 0.5 * 10 < t["mean_speed_deg_s"] < 1.5 * 10
     p = run_cli("sweep", "--speeds", "10", "--resistances", "0,1", "--amplitude", "20", "--window", "1", "--trials", "2",
                 "--json", "s.json", "--plot", "s.png", cwd=tmp_path)
     assert p.returncode == 0, p.stderr

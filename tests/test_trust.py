@@ -361,3 +361,14 @@ def test_runs_from_several_threads_take_turns(model):
     for t in ts:
         t.join(300)
     assert not errs and got == [want] * 3
+
+
+def test_long_flexions_print_progress(model, monkeypatch, capsys):
+    """progress=True (what the CLI passes): in a log (stderr not a terminal) plain
+    lines with the fraction simulated and the time left; every 30 s, here every chunk."""
+    from neuroelbow import scenarios
+
+    monkeypatch.setattr(scenarios._Progress, "PLAIN_EVERY_S", 0.0)
+    ne.flexion(model, speed_deg_s=10, amplitude_deg=40, trials=1, progress=True)
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "s simulated" in ln]
+    assert len(lines) >= 3 and all("flex 10 deg/s:" in ln and "s left" in ln for ln in lines)
