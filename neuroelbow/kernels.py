@@ -336,9 +336,11 @@ def active_state(gamma, lce, mp):
 
 
 @ijit
-def ce_velocity(f, q, fiso, lce, mp):
-    """CE velocity dlce/dt in m/s (negative = shortening) given normalised force
-    f = F_ce / (q Fmax) (paper eqs. 5-6 as restated in docs/model.md §3.6).
+def force_velocity(f, q, fiso, lce, mp):
+    """(v, num, den): the CE velocity v = dlce/dt (m/s, negative = shortening) at
+    normalised force f = F_ce / (q Fmax), and its slope dv/df = num / den (num,
+    den > 0; m/s per unit of f), analytic on the branch that v is taken from
+    (paper eqs. 5-6 as restated in docs/model.md §3.6).
 
     Eccentric branch: we implement docs/model.md's reading (§3.6) of the paper's eq. 6, with the
     lce_opt factor the printed formula omits and the denominator
@@ -347,31 +349,109 @@ def ce_velocity(f, q, fiso, lce, mp):
     f_lin = F_isom (1 + f_lin_frac (F_ecc - 1)) the hyperbola continues along its
     tangent (the linear eccentric condition), so v stays finite and C1.
 
+    Slope: concentric vscale lce_opt (F_isom + v_shape) / (f + v_shape)^2;
+    eccentric -lce_opt p1 / (f + p2)^2 up to f_lin, the tangent's
+    -lce_opt p1 / (f_lin + p2)^2 beyond (continuous at f_lin; it drops by the
+    factor sigma across f = F_isom).  A fraction, so the contraction pass divides
+    once for the whole CE step (ce_update).
+
     Both branches are computed and one is selected: branch-free, so the loop over
-    units that calls this vectorises (SIMD), which halves the muscles' cost.
+    units that calls this vectorises (SIMD), which halves the muscles' cost.  Each
+    branch is written over a common denominator (below), so v costs one division
+    and the slope none here.
     """
     lopt = mp[P_LOPT]
     fecc = mp[P_FECC]
+    phi = mp[P_FLIN]
     vscale = min(1.0, 3.333 * q) * mp[P_BREL]
     vshape = mp[P_AREL] * fiso if lce >= lopt else mp[P_AREL]
-    conc = -vscale * lopt * ((fiso + vshape) / (f + vshape) - 1.0)
+    # §3.6's formulas over common denominators, so that v and its slope take one
+    # division each on either branch.  Concentric: (F_isom + v_shape) / (f + v_shape) - 1
+    # = (F_isom - f) / (f + v_shape).  Eccentric, with a = (1 - F_ecc) F_isom = F_isom + p2,
+    # e = min(f, f_lin) + p2 and c = vscale / (sigma (F_isom + v_shape)):  p1 = -c a^2,
+    # p3 = c a, so p1 / e + p3 = c a (e - a) / e = c a (min(f, f_lin) - F_isom) / e, and
+    # f_lin + p2 = (1 - phi) a, so the tangent's slope -p1 / (f_lin + p2)^2 = c / (1 - phi)^2.
+    s = f + vshape
     a = (1.0 - fecc) * fiso
-    p1 = -vscale * a * a / (mp[P_SIGMA] * (fiso + vshape))
-    p2 = -fecc * fiso
-    p3 = -p1 / (fiso + p2)
-    flin = fiso * (1.0 + mp[P_FLIN] * (fecc - 1.0))
+    flin = fiso * (1.0 + phi * (fecc - 1.0))
     fh = min(f, flin)  # on the hyperbola up to f_lin, then along its tangent
-    d = flin + p2
-    ecc = lopt * (p1 / (fh + p2) + p3 - p1 / (d * d) * (f - fh))
-    return conc if f <= fiso else ecc
+    e = fh - fecc * fiso  # < 0 on the eccentric side
+    g = (1.0 - phi) * (1.0 - phi)
+    sd = mp[P_SIGMA] * (fiso + vshape)
+    vl = vscale * lopt
+    con = f <= fiso
+    vn = -vl * (fiso - f) if con else vl * (a * (fh - fiso) * g + e * (f - fh))
+    vd = s if con else sd * e * g
+    num = vl * (fiso + vshape) if con else vl * a * a
+    den = s * s if con else sd * e * e
+    return vn / vd, num, den
+
+
+@ijit
+def ce_velocity(f, q, fiso, lce, mp):
+    """CE velocity dlce/dt in m/s (negative = shortening) given normalised force
+    f = F_ce / (q Fmax): force_velocity's v (docs/model.md §3.6)."""
+    return force_velocity(f, q, fiso, lce, mp)[0]
+
+
+@ijit
+def ce_velocity_slope(f, q, fiso, lce, mp):
+    """dv/df of ce_velocity (m/s per unit of normalised force; > 0), analytic."""
+    _, num, den = force_velocity(f, q, fiso, lce, mp)
+    return num / den
+
+
+@ijit
+def ce_update(lce, v, zn, zd, dt, vmtc):
+    """The CE length after one step (docs/model.md §7.2):
+
+        lce + dt (v + w vmtc) / D,   D = (1 + z + z^2) / (1 + z),   w = D - 1.
+
+    v = dlce/dt at the step's start (force_velocity).  z = -dt dv/dlce >= 0 is the
+    step's stiffness, its tendon part z = dt (dv/df) 2 kse lse / (q Fmax) (the
+    length dependence of q and F_isom adds a few % and is left out), 0 where the
+    tendon is slack; it comes as zn / zd (zd > 0), so the step divides once.  vmtc
+    is dl_mtc/dt (m/s) over the step: simulate passes the joint's speed times the
+    moment arm, the isometric kernels 0 (see Accuracy).
+
+    Why this step.  Explicit Euler (lce + dt v) multiplies a deviation by 1 - z per
+    step: it alternates for z > 1 and diverges for z > 2, the chatter.  At 1 ms z
+    is ~0.2 for recruited units, but for resting ones (q = q0) lengthened at 20 and
+    29 deg/s it is 1.5 and 2.9, and beyond f_lin 10-40.  This step is linearly
+    implicit Euler, lce + dt v / (1 - dt J_w), with the Jacobian weighted
+    J_w = J z / (1 + z) (a W-method: first order with any Jacobian).  It multiplies
+    a deviation by 1 / (1 + z + z^2), in (0, 1] for every z: no alternation,
+    L-stable.  It stops short of the linearised v = 0 (D >= z), so on the eccentric
+    branch, where v is convex in lce, a taut tendon being lengthened cannot go
+    slack in one step.  For z << 1 it is explicit Euler (the paper's method) to
+    O(z^3) per step.
+
+    Accuracy.  Under lengthening at speed u with l_mtc held over the step
+    (vmtc = 0), the step settles where v = u D: the tendon lags by (D - 1) / z =
+    z / (1 + z) of one step's l_mtc motion.  That is O(z^2) for z << 1 (recruited
+    units at 20 deg/s: 0.07 % of their force at 1 ms, second order in dt) but ~7 %
+    for resting units (z grows to ~10 at the lagged state; first order).  Plain linearly implicit
+    Euler (D = 1 + z) lags a whole step, O(z): 5-10x more for recruited units.
+    Integrating exactly with l_mtc held, which sub-stepping converges to, gives
+    D = z / (1 - exp(-z)) = 1 + z/2 + ... (half a step's lag for small z: the held
+    l_mtc is a staircase): worse for z < 1, alike beyond; sub-stepping would also need
+    ~z/2 sub-steps (~20 beyond f_lin) for the whole pass, or a per-unit count that
+    does not vectorise.  With vmtc = u given, w vmtc is Rosenbrock's time-derivative
+    term and the steady state v = u is exact for every z.
+
+    Branch-free, one division: lce + dt (v zd (zd + zn) + vmtc zn^2) / (zd^2 + zd zn + zn^2).
+    With force_velocity's common denominators the contraction pass takes 8 divisions
+    per unit and step (explicit Euler's took 11)."""
+    return lce + dt * (v * zd * (zd + zn) + vmtc * zn * zn) / (zd * zd + zd * zn + zn * zn)
 
 
 @jit
-def muscles_step_trial(i, t, dt, e, lmtc, mus, st, force):
+def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
     """Trial i's muscles by one step dt from time t (s).
 
-    e, lmtc, force: (M,) excitation, musculotendon length (m), muscle force (N, the
-    sum of the units' tendon forces at the step's start).  mus: MuscleIn; st:
+    e, lmtc, vmtc, force: (M,) excitation, musculotendon length (m) and its rate over
+    the step (m/s; 0 where it is held), muscle force (N, the sum of the units'
+    tendon forces at the step's start).  mus: MuscleIn; st:
     UnitState, whose (T, M, U) arrays are updated in place at [i].
 
     Discharge process (docs/model.md §2): while E >= RTE the unit fires at
@@ -383,9 +463,10 @@ def muscles_step_trial(i, t, dt, e, lmtc, mus, st, force):
     nFR = 0 until its first discharge, which falls at a uniformly random phase of
     its first ISI, so units never start in lockstep.
 
-    Contraction (docs/model.md §3), explicit Euler: Ca2+ gamma with tau_act/tau_rel,
-    active state q(gamma, lce), tendon force from lse, CE velocity from the
-    force-velocity relation at f = F_se / (q Fmax).
+    Contraction (docs/model.md §3): Ca2+ gamma by explicit Euler with
+    tau_act/tau_rel, active state q(gamma, lce), tendon force from lse, CE velocity
+    from the force-velocity relation at f = F_se / (q Fmax), and the CE length by
+    the stabilised step of ce_update (docs/model.md §7.2).
 
     Two passes over the units: the discharges (scalar; a unit fires every ~25-125
     steps, so the branch is rarely taken), then the contraction, which is
@@ -436,6 +517,7 @@ def muscles_step_trial(i, t, dt, e, lmtc, mus, st, force):
                 nv[u] = 0.0
             sv[u] = spiked
         gv, lv, fv, qv, fm, ks = g[i, m], l[i, m], out_f[i, m], out_q[i, m], fmax[m], kse[m]
+        vm = vmtc[m]
         for u in range(nu):
             lce = lv[u]
             gamma = gv[u]
@@ -444,11 +526,18 @@ def muscles_step_trial(i, t, dt, e, lmtc, mus, st, force):
             fse = 0.0 if lse <= 0.0 else fse  # written so a NaN length stays NaN (the guard sees it)
             fiso = force_length(lce, mp)
             q = active_state(gamma, lce, mp)
-            v = ce_velocity(fse / (q * fm[u]), q, fiso, lce, mp)
+            fq = q * fm[u]
+            f = fse / fq
+            v, num, den = force_velocity(f, q, fiso, lce, mp)
+            # the step's stiffness z = zn / zd = -dt dv/dlce = dt (dv/df) 2 kse lse / (q Fmax),
+            # 0 where the tendon is slack (again so a NaN length stays NaN)
+            zn = dt * num * (2.0 * ks[u] * lse)
+            zn = 0.0 if lse <= 0.0 else zn
+            zd = den * fq
             cn = cmax * nv[u]
             tau = t_act if cn >= gamma else t_rel
             gv[u] = gamma + dt * (cn - gamma) / tau
-            lv[u] = lce + dt * v
+            lv[u] = ce_update(lce, v, zn, zd, dt, vm)
             qv[u] = q
             fv[u] = fse
         total = 0.0
@@ -469,7 +558,7 @@ def step_muscles(t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn, c,
     mus = MuscleIn(rte, fmax, kse, keys, mp, np.full(rte.shape[0], mp[P_CV]), np.zeros(rte.shape[0], np.uint8))
     st = UnitState(g, l, n, tn, c, out_f, out_q, out_s)
     for i in prange(e.shape[0]):
-        muscles_step_trial(i, t, dt, e[i], lmtc[i], mus, st, force[i])
+        muscles_step_trial(i, t, dt, e[i], lmtc[i], np.zeros(e.shape[1]), mus, st, force[i])
 
 
 @pjit
@@ -480,8 +569,9 @@ def run_muscles(nsteps, dt, e, lmtc, mus, st, force_hist):
     nt = e.shape[0]
     for i in prange(nt):
         force = np.empty(e.shape[1])
+        vzero = np.zeros(e.shape[1])
         for k in range(nsteps):
-            muscles_step_trial(i, k * dt, dt, e[i], lmtc[i], mus, st, force)
+            muscles_step_trial(i, k * dt, dt, e[i], lmtc[i], vzero, mus, st, force)
             for m in range(e.shape[1]):
                 force_hist[i, m, k] = force[m]
 
@@ -589,6 +679,7 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
         qcon = numba.carray(_f64_ptr(addrs[i, A_QFRC_CONSTRAINT]), 1)
         e = np.empty(nm)
         lm = np.empty(nm)
+        vm = np.empty(nm)
         force = np.empty(nm)
         ndelay = buf_th.shape[1]
         if err[i, E_CODE] != ERR_NONE:
@@ -624,7 +715,9 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
                                          control.inv_df)
                 e[1] = interp_excitation(fe, lm[1], control.inv_table, control.inv_l0, control.inv_dl,
                                          control.inv_df)
-            muscles_step_trial(i, t, dt, e, lm, muscles, state, force)
+            vm[0] = -plant.r_flex * om  # dl_mtc/dt over the step, at the step's joint speed
+            vm[1] = plant.r_ext * om
+            muscles_step_trial(i, t, dt, e, lm, vm, muscles, state, force)
             tres = field_torque(control, om)
             ctrl[0] = force[0]
             ctrl[1] = force[1]

@@ -63,23 +63,42 @@ def active_state(gamma, lce, p: ModelParams):
     return (m.q0 + rg3) / (1.0 + rg3)
 
 
-def ce_velocity(f, q, fiso, lce, p: ModelParams):
-    """Force-velocity as docs/model.md §3.6 restates it, vectorised (m/s, negative = shortening)."""
+def force_velocity(f, q, fiso, lce, p: ModelParams):
+    """Force-velocity as docs/model.md §3.6 restates it, vectorised: (v, num, den), the
+    CE velocity (m/s, negative = shortening) and its slope dv/df = num / den on the
+    selected branch, each branch over a common denominator as kernels.force_velocity
+    writes it (same operations, same order)."""
     m = p.muscle
     lopt = m.lce_opt_m
     f, q, fiso, lce = np.broadcast_arrays(*(np.asarray(a, float) for a in (f, q, fiso, lce)))
     vscale = np.minimum(1.0, 3.333 * q) * m.b_rel_per_s
     vshape = np.where(lce >= lopt, m.a_rel * fiso, m.a_rel)
-    conc = -vscale * lopt * ((fiso + vshape) / (f + vshape) - 1.0)
+    vl = vscale * lopt
+    s = f + vshape
+    # concentric: -vscale lopt ((fiso + vshape) / (f + vshape) - 1) = -vl (fiso - f) / s,
+    # slope vl (fiso + vshape) / s^2
+    vn_con, vd_con = -vl * (fiso - f), s
+    num_con, den_con = vl * (fiso + vshape), s * s
+    # eccentric: lopt (p1 / (f + p2) + p3) with p1 = -c a^2, p2 = -F_ecc fiso, p3 = -p1 / (fiso + p2)
+    # = c a, where a = (1 - F_ecc) fiso = fiso + p2 and c = vscale / sd, sd = sigma (fiso + vshape):
+    # = vl a (f - fiso) / (sd e), e = f + p2.  Beyond f_lin (fh = f_lin) its tangent adds
+    # lopt c (f - f_lin) / (1 - phi)^2, since f_lin + p2 = (1 - phi) a.  Slope lopt c a^2 / e^2.
     a = (1.0 - m.f_ecc) * fiso
-    p1 = -vscale * a * a / (m.sigma * (fiso + vshape))
-    p2 = -m.f_ecc * fiso
-    p3 = -p1 / (fiso + p2)
     flin = fiso * (1.0 + m.f_lin_frac * (m.f_ecc - 1.0))
     fh = np.minimum(f, flin)
-    d = flin + p2
-    ecc = lopt * (p1 / (fh + p2) + p3 - p1 / (d * d) * (f - fh))
-    return np.where(f <= fiso, conc, ecc)
+    e = fh - m.f_ecc * fiso
+    g = (1.0 - m.f_lin_frac) * (1.0 - m.f_lin_frac)
+    sd = m.sigma * (fiso + vshape)
+    vn_ecc, vd_ecc = vl * (a * (fh - fiso) * g + e * (f - fh)), sd * e * g
+    num_ecc, den_ecc = vl * a * a, sd * e * e
+    con = f <= fiso
+    v = np.where(con, vn_con, vn_ecc) / np.where(con, vd_con, vd_ecc)
+    return v, np.where(con, num_con, num_ecc), np.where(con, den_con, den_ecc)
+
+
+def ce_velocity(f, q, fiso, lce, p: ModelParams):
+    """Force-velocity as docs/model.md §3.6 restates it, vectorised (m/s, negative = shortening)."""
+    return force_velocity(f, q, fiso, lce, p)[0]
 
 
 class Twin:
@@ -88,7 +107,7 @@ class Twin:
     def __init__(self, p: ModelParams, rte, fmax, kse, keys):
         self.p, self.rte, self.fmax, self.kse, self.keys = p, rte, fmax, kse, keys
 
-    def step(self, t, dt, e, lmtc, g, l, n, tn, c):
+    def step(self, t, dt, e, lmtc, g, l, n, tn, c, vmtc=0.0):
         """e, lmtc broadcast against the unit arrays (add a trailing unit axis).
         Updates g, l, n, tn, c in place; returns (fse, q, spiked)."""
         p, pool, mus = self.p, self.p.pool, self.p.muscle
@@ -117,11 +136,19 @@ class Twin:
         fse = np.where(lse <= 0, 0.0, self.kse * lse * lse)
         fiso = force_length(l, p)
         q = active_state(g, l, p)
-        v = ce_velocity(fse / (q * self.fmax), q, fiso, l, p)
+        fq = q * self.fmax
+        f = fse / fq
+        v, num, den = force_velocity(f, q, fiso, l, p)
+        # the stabilised CE step (docs/model.md §7.2): lce + dt v (1 + z) / (1 + z + z^2)
+        # with z = zn / zd = -dt dv/dlce, the tendon's share (dv/df) 2 kse lse / (q Fmax),
+        # 0 where the tendon is slack, over the common denominator zd^2 (one division);
+        # vmtc: dl_mtc/dt over the step (kernels.ce_update's), broadcast like lmtc
+        zn = np.where(lse <= 0, 0.0, dt * num * (2.0 * self.kse * lse))
+        zd = den * fq
         cn = mus.c_mol_l * n
         tau = np.where(cn >= g, mus.tau_act_s, mus.tau_rel_s)
         g += dt * (cn - g) / tau
-        l += dt * v
+        l += dt * (v * zd * (zd + zn) + vmtc * zn * zn) / (zd * zd + zd * zn + zn * zn)
         return fse, q, spiked
 
 
@@ -147,7 +174,9 @@ def run_isometric_straightforward(params: ModelParams, plant, keys, excitation, 
         for k in range(nsteps):
             th = d.qpos[0]
             lm = np.array([[lref - r_f * (th - theta_ref)], [lref + r_e * (th - theta_ref)]])
-            fse, _, _ = twin.step(k * plant.dt, plant.dt, e, lm, g, l, n, tn, c)
+            om = d.qvel[0]  # the held joint creeps a little: its l_mtc rate, as the kernel passes it
+            vm = np.array([[-r_f * om], [r_e * om]])
+            fse, _, _ = twin.step(k * plant.dt, plant.dt, e, lm, g, l, n, tn, c, vm)
             d.ctrl[:] = fse.sum(axis=1)
             mujoco.mj_step(plant.model, d)
             out[i, k] = d.ctrl[0]

@@ -78,7 +78,7 @@ def test_force_velocity_finite_and_c1_through_linear_condition(params, q):
     assert np.isfinite(big).all()
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=False)  # not cached: numba would not see a change of the kernel it inlines
 def _v_compiled(f, q, fiso, lce, mp):
     """kernels.ce_velocity as the compiled loops use it: inlined into a numba caller."""
     out = np.empty(f.size)

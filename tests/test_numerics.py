@@ -105,25 +105,27 @@ def _longest_alternation(x):
     return best
 
 
-# Known defect (why the fast cases fail): the explicit-Euler CE update oscillates where
-# dt |dv/dlce| > 1 and is unstable where > 2.  The eccentric hyperbola steepens towards
-# its asymptote F_ecc, and its linear continuation beyond f_lin (95 % of the way there)
-# keeps the tangent there, ~400x the slope at f_iso; with the tendon's stiffness
-# 2 sqrt(f/q) / lse_max per q Fmax this is crossed first by low-q (unrecruited) units,
-# from ~0.012-0.015 m/s of l_mtc lengthening (17-21 deg/s at r = 0.04 m); at 0.5 m/s
-# the overshoot even slackens tendons.
-_CHATTER = ("known defect: the explicit-Euler CE update chatters on the steep eccentric branch "
-            "from ~0.012-0.015 m/s of lengthening (17-21 deg/s at r = 0.04 m); "
-            "to be fixed by a semi-implicit CE update")
-
-
+# Why the fast cases used to fail: explicit Euler's CE update multiplies a deviation by
+# 1 - dt |dv/dlce| per step, so it oscillates where dt |dv/dlce| > 1 and is unstable where
+# > 2.  The eccentric hyperbola steepens towards its asymptote F_ecc, and its linear
+# continuation beyond f_lin (95 % of the way there) keeps the tangent there, ~400x the
+# slope at f_iso; with the tendon's stiffness 2 sqrt(f/q) / lse_max per q Fmax this is
+# crossed first by low-q (unrecruited) units, from ~0.012-0.015 m/s of l_mtc lengthening
+# (17-21 deg/s at r = 0.04 m), and at 0.5 m/s the overshoot even slackened tendons
+# (explicit Euler: runs of 34-37 alternations, up to 120 slackened units).  The
+# stabilised step (kernels.ce_update, docs/model.md §7.2) has the factor
+# 1 / (1 + z + z^2) in (0, 1] instead, for every z = dt |dv/dlce|: every case passes,
+# the fast ones included, so none is marked xfail.
 @pytest.mark.parametrize("speed_m_s, stretch_m, e", [
     pytest.param(0.005, 0.010, 0.0, id="7deg/s-rest"),
     pytest.param(0.005, 0.010, 10.0, id="7deg/s-E10"),
     pytest.param(0.005, 0.010, 60.0, id="7deg/s-E60"),
-    pytest.param(0.020, 0.010, 10.0, id="29deg/s-E10", marks=pytest.mark.xfail(strict=True, reason=_CHATTER)),
-    pytest.param(0.5, 0.020, 0.0, id="0.5m/s-rest", marks=pytest.mark.xfail(strict=True, reason=_CHATTER)),
-    pytest.param(0.5, 0.020, 60.0, id="0.5m/s-E60", marks=pytest.mark.xfail(strict=True, reason=_CHATTER)),
+    pytest.param(0.020, 0.010, 0.0, id="29deg/s-rest"),
+    pytest.param(0.020, 0.010, 10.0, id="29deg/s-E10"),
+    pytest.param(0.020, 0.010, 60.0, id="29deg/s-E60"),
+    pytest.param(0.5, 0.020, 0.0, id="0.5m/s-rest"),
+    pytest.param(0.5, 0.020, 10.0, id="0.5m/s-E10"),
+    pytest.param(0.5, 0.020, 60.0, id="0.5m/s-E60"),
 ])
 def test_imposed_lengthening_force_does_not_chatter(params, speed_m_s, stretch_m, e):
     """Imposed lengthening (speed at r = 0.04 m in the id): no unit's force alternates
@@ -137,8 +139,9 @@ def test_imposed_lengthening_force_does_not_chatter(params, speed_m_s, stretch_m
     only at its extrema, which those slow inputs set.  A local extremum at each of
     several consecutive samples can only come from coinciding events: at most a smooth
     extremum, a discharge and a ramp corner within 3 samples.  A run of 4 or more is
-    the 500 Hz alternation of an unstable explicit update.  Measured: at most 2 at
-    7 deg/s; 34-37 where it chatters.
+    the 500 Hz alternation of an unstable explicit update.  Measured with the
+    stabilised step: at most 2 in every case (explicit Euler: 34-37 at 29 deg/s-E10
+    and 0.5 m/s-E60).
 
     Why no slack tendon: in the continuous model F -> 0 means f -> 0 < f_iso, where
     the CE shortens (v < 0) while l_mtc lengthens, which stretches the tendon: F > 0
@@ -156,7 +159,7 @@ def test_imposed_lengthening_force_does_not_chatter(params, speed_m_s, stretch_m
     assert not went_slack.any(), f"{went_slack.sum()} taut units went slack while being lengthened"
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=False)  # not cached: numba would not see a change of the kernel it inlines
 def _v_compiled(f, q, fiso, lce, mp):
     """kernels.ce_velocity inlined into a numba caller, as the compiled loops use it."""
     out = np.empty(f.size)

@@ -100,7 +100,8 @@ def _controller_twin(params, plant, mv, keys, nsteps, delay_error=0):
             fe = f_cc + max(-tau, 0.0) / r_e
             e = np.array([_bilinear(ff, lm[0], cin.inv_table, grid),
                           _bilinear(fe, lm[1], cin.inv_table, grid)])
-            fse, _, _ = twin.step(k * plant.dt, plant.dt, e[:, None], lm[:, None], g, l, n, tn, c)
+            vm = np.array([-r_f * om, r_e * om])  # dl_mtc/dt over the step, as the kernel passes it
+            fse, _, _ = twin.step(k * plant.dt, plant.dt, e[:, None], lm[:, None], g, l, n, tn, c, vm[:, None])
             force = [sum(fse[m].tolist()) for m in range(2)]
             if kind == K.FIELD_LOAD:
                 tres = -level
