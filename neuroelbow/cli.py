@@ -180,7 +180,7 @@ def cmd_isometric(args) -> int:
 
 def _flex_kwargs(args) -> dict:
     return dict(amplitude_deg=args.amplitude, start_deg=args.start, field=args.field, window_s=args.window,
-                attribution=args.attribution,
+                attribution=args.attribution, impedance=args.impedance,
                 cocontraction_pct_mvc=args.cocontraction, feedback=args.feedback, trials=args.trials, seed=args.seed,
                 log=_log)
 
@@ -412,6 +412,9 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--attribution", action="store_true",
                         help="also run each condition, same seeds, without discharge noise, as Hill-only "
                              "muscles and with one muscle's noise only: where the speed variability comes from")
+        sp.add_argument("--impedance", action="store_true",
+                        help="also probe the joint's stiffness and damping (noise-free run, small torque pulse "
+                             "in the CV window, against its twin)")
         sp.add_argument("--trials", default=10, type=integer, help="trials per condition (default 10)")
         sp.add_argument("--seed", default=0, type=integer, help="the run's seed (default 0)")
         sp.add_argument("--json", help="write results as JSON here")

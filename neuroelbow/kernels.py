@@ -206,6 +206,7 @@ class ControlIn(NamedTuple):
     plan_angle: np.ndarray = _NO_PLAN  # planned angle (rad)
     plan_speed: np.ndarray = _NO_PLAN  # planned speed (rad/s)
     plan_torque: np.ndarray = _NO_PLAN  # feed-forward torque (N m)
+    plan_ext: np.ndarray = _NO_PLAN  # external torque on the joint (N m), e.g. an impedance probe; empty = none
     kp: float = 0.0  # PD feedback on the angle error (N m/rad)
     kd: float = 0.0  # and on the speed error (N m s/rad)
     f_cc: float = 0.0  # co-contraction force of each muscle (N)
@@ -721,7 +722,7 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
             tres = field_torque(control, om)
             ctrl[0] = force[0]
             ctrl[1] = force[1]
-            qfrc[0] = tres
+            qfrc[0] = tres + (control.plan_ext[k] if control.plan_ext.size else 0.0)
             _call_mj_step(plant.mj_step, plant.model, addrs[i, A_DATA])
             hist[i, CH_F_FLEX, k] = force[0]
             hist[i, CH_F_EXT, k] = force[1]

@@ -18,6 +18,7 @@ twin is ``Field.torque`` here (kernels' module docstring: adding a field or a la
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
@@ -232,7 +233,7 @@ def _inverse_table(params: ModelParams, r: float, lo: float, hi: float, nl: int 
     return table, np.array([lmin, lens[1] - lens[0], df]), mvc_ref
 
 
-def build_inputs(params, plant, plan: FlexionPlan, field: Field):
+def build_inputs(params, plant, plan: FlexionPlan, field: Field, *, ext_torque=None):
     """The controller's inputs for plan against field, with params.controller (the
     one source of the controller's constants).  Refuses a plan the muscles cannot
     carry out: a torque beyond what either muscle delivers at full excitation."""
@@ -244,6 +245,7 @@ def build_inputs(params, plant, plan: FlexionPlan, field: Field):
     _check_feasible(params, plant, theta, tau, f_cc, field)
     control = K.ControlIn(  # K.conform (below) casts the scalars to their declared types
         kind=K.CTRL_MOVEMENT, plan_angle=theta, plan_speed=w, plan_torque=tau,
+        plan_ext=np.zeros(0) if ext_torque is None else np.asarray(ext_torque, float),
         kp=ctl.kp_nm_per_rad, kd=ctl.kd_nms_per_rad, f_cc=f_cc,
         delay_steps=round(ctl.delay_s / plant.dt), feedback=ctl.feedback,
         inv_table=table, inv_l0=grid[0], inv_dl=grid[1], inv_df=grid[2],
@@ -391,13 +393,49 @@ def attribution(params, plant, mv, keys, nsteps, plan, window_s, full_res) -> di
     return {"cv_speed_pct": out, "noise_share_of_speed_variance": share}
 
 
+# the impedance probe: a raised-cosine torque pulse (impedance.pulse_torque) 0.2 s into
+# the CV window, 80 ms long (shorter than the 60 ms-delayed feedback's half-period),
+# of 0.015 N m per deg/s of target speed, at most 0.3 N m, so the speed deviation
+# (~15-25 deg/s per N m) stays well below the movement's own speed: linear response
+IMPEDANCE_PULSE_S = 0.08
+IMPEDANCE_NM_PER_DEG_S = 0.015
+IMPEDANCE_MAX_NM = 0.3
+
+
+def impedance(params, plant, plan, field, window_s) -> dict:
+    """The joint's stiffness and damping during the constant-speed phase (muscles,
+    feedback and field together): the noise-free run (isi_cv = 0) with a small
+    torque pulse, fitted (impedance.impedance_from_twins: I q'' + B q' + K q =
+    pulse) against its unperturbed twin (same seed).  Returns
+    {"stiffness_nm_per_rad", "damping_nms_per_rad", "r2", "pulse_nm", ...}."""
+    from . import impedance as Z
+
+    quiet = dataclasses.replace(params, pool=dataclasses.replace(params.pool, isi_cv=0.0))
+    mv, n, _ = build_inputs(quiet, plant, plan, field)
+    _, c1 = plan.constant_window()
+    t_on = c1 - window_s + 0.2
+    amp = min(IMPEDANCE_MAX_NM, IMPEDANCE_NM_PER_DEG_S * plan.speed_deg_s)
+    pulse = Z.pulse_torque(n, plant.dt, t_on, duration_s=IMPEDANCE_PULSE_S, amplitude_nm=amp)
+    mvp, _, _ = build_inputs(quiet, plant, plan, field, ext_torque=pulse)
+    keys = engine.trial_keys(0, engine.STREAM_FLEX, [0], 2, params.pool.n_units)
+    twin = engine.run(quiet, plant, keys, n, movement=mv)
+    hit = engine.run(quiet, plant, keys, n, movement=mvp)
+    win = Z.analysis_window(t_on, plant.dt, n)
+    fit = Z.impedance_from_twins(hit.channel("angle_rad")[0], twin.channel("angle_rad")[0], pulse, plant.dt,
+                                 plant.inertia_kg_m2, window=win, omega_rad_s=hit.channel("velocity_rad_s")[0],
+                                 omega_twin_rad_s=twin.channel("velocity_rad_s")[0])
+    return {"stiffness_nm_per_rad": float(fit["stiffness_nm_per_rad"]),
+            "damping_nms_per_rad": float(fit["damping_nms_per_rad"]), "r2": float(fit["r2"]),
+            "pulse_nm": float(amp), "pulse_s": IMPEDANCE_PULSE_S, "peak_deviation_deg": float(fit["peak_deviation_deg"])}
+
+
 def summarize(per_trial: list[dict]) -> dict:
     return {k: M.mean_sd([t[k] for t in per_trial]) for k in MEASURE_KEYS}
 
 
 def run_flexion(params: ModelParams, plant: Plant, plan: FlexionPlan, field: Field, *,
                 trials: int, seed: int, detail_trial: int = -1, progress=None,
-                window_s: float = DEFAULT_WINDOW_S, attribute: bool = False):
+                window_s: float = DEFAULT_WINDOW_S, attribute: bool = False, probe_impedance: bool = False):
     """Run one flexion condition with params.controller; returns (results dict,
     per-trial list, RunResult).  Trial j draws from (seed, STREAM_FLEX, j), whatever
     the condition: every condition of a sweep shares its random numbers.
@@ -415,6 +453,8 @@ def run_flexion(params: ModelParams, plant: Plant, plan: FlexionPlan, field: Fie
     results = summarize(per)
     if attribute:
         results["attribution"] = attribution(params, plant, mv, keys, nsteps, plan, window_s, res)
+    if probe_impedance:
+        results["impedance"] = impedance(params, plant, plan, field, window_s)
     return results, per, res
 
 

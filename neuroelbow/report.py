@@ -49,14 +49,21 @@ def _flex_row(speed, res_nm, field, r) -> str:
 
 
 def _attribution_lines(label: str, r: dict) -> list[str]:
+    out = []
+    imp = r.get("impedance")
+    if imp:
+        out.append(f"  {label} joint impedance (noise-free, {imp['pulse_nm']:g} N m pulse): stiffness "
+                   f"{imp['stiffness_nm_per_rad']:.2f} N m/rad, damping {imp['damping_nms_per_rad']:.3f} N m s/rad "
+                   f"(fit r2 {imp['r2']:.3f})")
     att = r.get("attribution")
     if not att:
-        return []
+        return out
     cv = att["cv_speed_pct"]
     share = att["noise_share_of_speed_variance"]
     parts = ", ".join(f"{k} {'n/a' if v['mean'] is None else format(v['mean'], '.1f')}" for k, v in cv.items())
-    return [f"  {label} CV of speed (%) by source: {parts}; discharge noise makes "
-            f"{100 * share['mean']:.0f} % of the speed variance (SD across trials {_sd(share['sd'] and 100 * share['sd'], '.0f')} %)"]
+    return out + [f"  {label} CV of speed (%) by source: {parts}; discharge noise makes "
+                  f"{100 * share['mean']:.0f} % of the speed variance (SD across trials "
+                  f"{_sd(share['sd'] and 100 * share['sd'], '.0f')} %)"]
 
 
 def flex_table(run: dict) -> str:

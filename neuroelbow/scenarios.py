@@ -167,7 +167,8 @@ def _nums(name, v, **kw) -> list[float]:
 
 
 # inputs a result may lack (written before they existed), with the value they had
-OPTIONAL_INPUTS = {"field_omega0_deg_s": 1.0, "window_s": DEFAULT_WINDOW_S, "attribution": False}
+OPTIONAL_INPUTS = {"field_omega0_deg_s": 1.0, "window_s": DEFAULT_WINDOW_S, "attribution": False,
+                   "impedance": False}
 
 
 def _require(inputs: dict, keys, scenario: str) -> None:
@@ -184,7 +185,7 @@ def _require(inputs: dict, keys, scenario: str) -> None:
 
 ISOMETRIC_INPUTS = ("excitation", "target_mvc_pct", "trials", "duration_s", "discard_s", "seed")
 FLEX_COMMON = ("amplitude_deg", "start_deg", "field", "field_omega0_deg_s", "cocontraction_pct_mvc", "feedback",
-               "trials", "seed", "window_s", "attribution")
+               "trials", "seed", "window_s", "attribution", "impedance")
 FLEX_INPUTS = FLEX_COMMON + ("speed_deg_s", "resistance_nm")
 SWEEP_INPUTS = FLEX_COMMON + ("speeds_deg_s", "resistances_nm")
 
@@ -213,8 +214,9 @@ def _validate_flex_common(inputs: dict) -> dict:
     out = {**OPTIONAL_INPUTS, **inputs}
     out["field_omega0_deg_s"] = _num("field_omega0_deg_s", out["field_omega0_deg_s"], lo=0.0, lo_open=True)
     out["window_s"] = _num("window_s", out["window_s"], lo=0.1)
-    if out["attribution"] not in (True, False):
-        raise bad_value("attribution", out["attribution"], "must be true or false")
+    for k in ("attribution", "impedance"):
+        if out[k] not in (True, False):
+            raise bad_value(k, out[k], "must be true or false")
     out["amplitude_deg"] = _num("amplitude_deg", inputs["amplitude_deg"], lo=0.0, lo_open=True)
     out["start_deg"] = _num("start_deg", inputs["start_deg"])
     if inputs["field"] not in FIELDS:
@@ -255,6 +257,10 @@ def _flat(prefix_row: dict, measures: dict) -> dict:
     row = dict(prefix_row)
     measures = dict(measures)
     att = measures.pop("attribution", None)
+    imp = measures.pop("impedance", None)
+    if imp:
+        measures["stiffness_nm_per_rad"] = imp["stiffness_nm_per_rad"]
+        measures["damping_nms_per_rad"] = imp["damping_nms_per_rad"]
     if att:
         for variant, ms in att["cv_speed_pct"].items():
             measures[f"cv_speed_pct_{variant}"] = ms
@@ -582,7 +588,7 @@ def flexion(model: Model | None = None, *, speed_deg_s: float = 5.0, amplitude_d
             start_deg: float = 40.0, field: Field | str = DEFAULT_FIELD, resistance_nm: float | None = None,
             cocontraction_pct_mvc: float | None = None, feedback: bool | None = None, trials: int = 10,
             seed: int = 0, detail_trial: int = -1, window_s: float = DEFAULT_WINDOW_S, attribution: bool = False,
-            progress=None, log=None) -> FlexionResult:
+            impedance: bool = False, progress=None, log=None) -> FlexionResult:
     """One slow-flexion condition: start_deg -> start_deg + amplitude_deg at
     speed_deg_s (minimum-jerk ramps of 0.5 s, holds of 0.5 and 1.5 s) against a
     resistive field (``Field(kind, level)``, or a kind and resistance_nm), under the
@@ -594,6 +600,9 @@ def flexion(model: Model | None = None, *, speed_deg_s: float = 5.0, amplitude_d
     noise, as Hill-only muscles (rate mode) and with one muscle's noise only
     (movement.ATTRIBUTION); results["attribution"] then says how much of the
     speed's variance the discharge noise makes (4 more runs of the condition).
+    impedance: also probe the joint's stiffness and damping in the noise-free run
+    with a small torque pulse against its twin (movement.impedance; 2 more runs of
+    one trial): results["impedance"].
     progress: True for a bar on stderr, or a callable(fraction); log: a callable
     for warning lines (default: warnings to stderr)."""
     model = _model(model)
@@ -602,7 +611,8 @@ def flexion(model: Model | None = None, *, speed_deg_s: float = 5.0, amplitude_d
                                    "field_omega0_deg_s": omega0,
                                    "cocontraction_pct_mvc": cocontraction_pct_mvc, "feedback": feedback,
                                    "trials": trials, "seed": seed, "speed_deg_s": speed_deg_s,
-                                   "resistance_nm": level, "window_s": window_s, "attribution": attribution})
+                                   "resistance_nm": level, "window_s": window_s, "attribution": attribution,
+                                   "impedance": impedance})
     if not (isinstance(detail_trial, int) and -1 <= detail_trial < inputs["trials"]):
         raise bad_value("detail_trial", detail_trial, f"must be < {inputs['trials']} (the run's number of trials), or -1 for none")
     run_model = _controller_model(model, inputs["cocontraction_pct_mvc"], inputs["feedback"])
@@ -613,7 +623,8 @@ def flexion(model: Model | None = None, *, speed_deg_s: float = 5.0, amplitude_d
     try:
         r, per, res = run_flexion(run_model.params, run_model.plant, plan, fld, trials=inputs["trials"],
                                   seed=inputs["seed"], detail_trial=detail_trial, window_s=inputs["window_s"],
-                                  attribute=inputs["attribution"], progress=lambda f: bar.to(f * plan.duration_s))
+                                  attribute=inputs["attribution"], probe_impedance=inputs["impedance"],
+                                  progress=lambda f: bar.to(f * plan.duration_s))
     finally:
         bar.close()
     _warn_untracked(per, plan, fld, log)
@@ -627,7 +638,7 @@ def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0
           field: str | Field = DEFAULT_FIELD, amplitude_deg: float = 40.0, start_deg: float = 40.0,
           cocontraction_pct_mvc: float | None = None, feedback: bool | None = None, trials: int = 10,
           seed: int = 0, record=None, conditions=None, window_s: float = DEFAULT_WINDOW_S,
-          attribution: bool = False, progress=None, log=None) -> SweepResult:
+          attribution: bool = False, impedance: bool = False, progress=None, log=None) -> SweepResult:
     """Slow flexion over speeds (deg/s) x resistances (field level), each condition
     exactly as :func:`flexion` runs it (so a cell equals the same flexion, bit for
     bit).  Every condition is checked before the first runs.  Ctrl-C or SIGTERM
@@ -646,6 +657,7 @@ def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0
         kind, omega0 = field, OPTIONAL_INPUTS["field_omega0_deg_s"]
     inputs = validate_sweep_inputs({"amplitude_deg": amplitude_deg, "start_deg": start_deg, "field": kind,
                                     "field_omega0_deg_s": omega0, "window_s": window_s, "attribution": attribution,
+                                    "impedance": impedance,
                                     "cocontraction_pct_mvc": cocontraction_pct_mvc, "feedback": feedback,
                                     "trials": trials, "seed": seed, "speeds_deg_s": list(speeds) if not
                                     isinstance(speeds, (int, float)) else speeds,
@@ -672,7 +684,7 @@ def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0
             keep = record is not None and c == record
             r, per, res = run_flexion(run_model.params, run_model.plant, plan, fld, trials=inputs["trials"],
                                       seed=inputs["seed"], detail_trial=0 if keep else -1, window_s=inputs["window_s"],
-                                      attribute=inputs["attribution"],
+                                      attribute=inputs["attribution"], probe_impedance=inputs["impedance"],
                                       progress=lambda f, d=done_sim, p=plan: bar.to(d + f * p.duration_s))
             _warn_untracked(per, plan, fld, log)
             if keep:
@@ -819,7 +831,7 @@ def _replay_flex(model, old):
                    field=Field(i["field"], i["resistance_nm"], omega0_deg_s=i["field_omega0_deg_s"]),
                    cocontraction_pct_mvc=i["cocontraction_pct_mvc"],
                    feedback=i["feedback"], trials=i["trials"], seed=i["seed"], window_s=i["window_s"],
-                   attribution=i["attribution"])
+                   attribution=i["attribution"], impedance=i["impedance"])
 
 
 def _replay_sweep(model, old):
@@ -834,7 +846,8 @@ def _replay_sweep(model, old):
                  field=Field(i["field"], 0.0, omega0_deg_s=i["field_omega0_deg_s"]),
                  amplitude_deg=i["amplitude_deg"], start_deg=i["start_deg"],
                  cocontraction_pct_mvc=i["cocontraction_pct_mvc"], feedback=i["feedback"], trials=i["trials"],
-                 seed=i["seed"], conditions=conds, window_s=i["window_s"], attribution=i["attribution"])
+                 seed=i["seed"], conditions=conds, window_s=i["window_s"], attribution=i["attribution"],
+                 impedance=i["impedance"])
 
 
 _RUNNERS = {"isometric": _replay_isometric, "flex": _replay_flex, "sweep": _replay_sweep}

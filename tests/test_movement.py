@@ -116,3 +116,18 @@ def test_attribution_variants_are_the_runs_they_name(model):
     row = fx.summary[0]  # flattened for tables
     assert row["cv_speed_pct_rate_mode"] == att["cv_speed_pct"]["rate_mode"]["mean"]
     assert row["noise_share_of_speed_variance"] == att["noise_share_of_speed_variance"]["mean"]
+
+
+def test_impedance_probe_sees_a_viscous_field(model):
+    """The fitted joint damping rises by the viscous field's B: the field is a damper
+    of B in parallel with the muscles and feedback, which the probe (noise-free run,
+    torque pulse against its twin) must see.  Within 5 %: the fit recovers known
+    spring-dampers within 0.5 % (tests/test_impedance.py), and the muscles' own
+    response at the two conditions differs a little (their forces differ)."""
+    import neuroelbow as ne
+
+    kw = dict(speed_deg_s=10, amplitude_deg=40, trials=1, impedance=True)
+    base = ne.flexion(model, field=ne.Field("viscous", 0.0), **kw).results["impedance"]
+    damped = ne.flexion(model, field=ne.Field("viscous", 4.0), **kw).results["impedance"]
+    assert base["r2"] > 0.95 and damped["r2"] > 0.95
+    assert damped["damping_nms_per_rad"] - base["damping_nms_per_rad"] == pytest.approx(4.0, rel=0.05)
