@@ -210,6 +210,8 @@ class ControlIn(NamedTuple):
     kp: float = 0.0  # PD feedback on the angle error (N m/rad)
     kd: float = 0.0  # and on the speed error (N m s/rad)
     f_cc: float = 0.0  # co-contraction force of each muscle (N)
+    plan_cc: np.ndarray = _NO_PLAN  # per step, replacing f_cc where given (co-contraction rising with load)
+    plan_gain: np.ndarray = _NO_PLAN  # per step, a factor on kp and kd where given (gains scaling with activation)
     delay_steps: int = 0  # feedback delay (steps); sizes Outputs' delay lines
     feedback: bool = False  # PD feedback on
     inv_table: np.ndarray = _NO_TABLE  # (NL, NF) excitation at (l_mtc, force), see interp_excitation
@@ -707,9 +709,10 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
                 if control.feedback and k >= ndelay - 1:
                     kd_ = k - (ndelay - 1)
                     old = (k + 1) % ndelay
-                    tau += (control.kp * (control.plan_angle[kd_] - buf_th[i, old])
-                            + control.kd * (control.plan_speed[kd_] - buf_om[i, old]))
-                f_cc = control.f_cc
+                    gain = control.plan_gain[k] if control.plan_gain.size else 1.0
+                    tau += gain * (control.kp * (control.plan_angle[kd_] - buf_th[i, old])
+                                   + control.kd * (control.plan_speed[kd_] - buf_om[i, old]))
+                f_cc = control.plan_cc[k] if control.plan_cc.size else control.f_cc
                 ff = f_cc + (tau / plant.r_flex if tau > 0.0 else 0.0)
                 fe = f_cc + (-tau / plant.r_ext if tau < 0.0 else 0.0)
                 e[0] = interp_excitation(ff, lm[0], control.inv_table, control.inv_l0, control.inv_dl,

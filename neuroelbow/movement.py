@@ -242,41 +242,49 @@ def build_inputs(params, plant, plan: FlexionPlan, field: Field, *, ext_torque=N
     table, grid, fmax_static = inverse_table(params, plant)
     tau = plant.inertia_kg_m2 * a + plant.damping_nms * w - field.torque(w) - plant.gravity_torque_nm(theta)
     f_cc = ctl.cocontraction_pct_mvc / 100.0 * fmax_static
-    _check_feasible(params, plant, theta, tau, f_cc, field)
+    # the mechanisms, off by default (empty rows: the kernel uses f_cc and gain 1)
+    r_f, r_e = plant.moment_arms_m
+    load = np.maximum(tau, 0.0) / r_f + np.maximum(-tau, 0.0) / r_e  # the agonist's force above co-contraction
+    cc = f_cc + ctl.cocontraction_load_gain * load
+    plan_cc = cc if ctl.cocontraction_load_gain > 0 else np.zeros(0)
+    plan_gain = np.zeros(0)
+    if ctl.feedback_gain_scaling > 0 and f_cc > 0:
+        plan_gain = ((cc + load) / cc) ** ctl.feedback_gain_scaling
+    _check_feasible(params, plant, theta, tau, cc, field)
     control = K.ControlIn(  # K.conform (below) casts the scalars to their declared types
         kind=K.CTRL_MOVEMENT, plan_angle=theta, plan_speed=w, plan_torque=tau,
         plan_ext=np.zeros(0) if ext_torque is None else np.asarray(ext_torque, float),
-        kp=ctl.kp_nm_per_rad, kd=ctl.kd_nms_per_rad, f_cc=f_cc,
+        kp=ctl.kp_nm_per_rad, kd=ctl.kd_nms_per_rad, f_cc=f_cc, plan_cc=plan_cc, plan_gain=plan_gain,
         delay_steps=round(ctl.delay_s / plant.dt), feedback=ctl.feedback,
         inv_table=table, inv_l0=grid[0], inv_dl=grid[1], inv_df=grid[2],
         field_kind=FIELDS[field.kind], field_level=field.level, field_omega0=math.radians(field.omega0_deg_s))
-    r_f, r_e = plant.moment_arms_m
     th_ref = math.radians(params.plant.theta_ref_deg)
     lref = params.muscle.l_mtc_ref_m
     t0 = tau[0]
-    ff = f_cc + max(t0, 0) / r_f
-    fe = f_cc + max(-t0, 0) / r_e
+    ff = cc[0] + max(t0, 0) / r_f
+    fe = cc[0] + max(-t0, 0) / r_e
     e_init = np.array([K.interp_excitation(ff, lref - r_f * (theta[0] - th_ref), table, *grid),
                        K.interp_excitation(fe, lref + r_e * (theta[0] - th_ref), table, *grid)])
     mv = engine.MovementInputs(control=K.conform(control), theta0_rad=float(theta[0]), e_init=e_init)
     return mv, theta.size, fmax_static
 
 
-def _check_feasible(params, plant, theta, tau, f_cc, field):
+def _check_feasible(params, plant, theta, tau, cc, field):
     """Each muscle must deliver its share of the plan's torque (above co-contraction)
     at every angle with E <= 100: else the arm cannot follow the plan at all."""
     r_f, r_e = plant.moment_arms_m
     th_ref = math.radians(params.plant.theta_ref_deg)
     lref = params.muscle.l_mtc_ref_m
     idx = np.unique(np.linspace(0, theta.size - 1, 201).astype(int))
-    th, tq = theta[idx], tau[idx]
+    th, tq, cck = theta[idx], tau[idx], np.broadcast_to(cc, theta.shape)[idx]
     for name, r, sign, lm in (("flexor", r_f, 1.0, lref - r_f * (th - th_ref)),
                               ("extensor", r_e, -1.0, lref + r_e * (th - th_ref))):
-        need = f_cc + np.maximum(sign * tq, 0.0) / r
+        need = cck + np.maximum(sign * tq, 0.0) / r
         fmax = K.static_force(100.0, lm, params)
         over = np.flatnonzero(need > fmax)
         if over.size:
             k = int(over[np.argmax((need - fmax)[over])])
+            f_cc = cck[k]
             raise ParameterError(
                 f"the plan needs {sign * tq[k]:.3g} N m from the {name} at {math.degrees(th[k]):.0f} deg "
                 f"({need[k]:.0f} N with co-contraction), more than its {fmax[k]:.0f} N at full excitation "

@@ -179,6 +179,15 @@ class ControllerParams(_Validated):
         "N m s/rad", "DECISION: damping of the feedback loop", 0, 100))
     delay_s: float = field(default=0.060, metadata=_meta(
         "s", "DECISION: long-latency stretch response 50-70 ms (visual ~150 ms)", 0, 1))
+    cocontraction_load_gain: float = field(default=0.0, metadata=_meta(
+        "", "mechanism (a), off in the paper's model: both muscles' co-contraction force rises by this "
+        "fraction of the agonist's load force. Pincivero, Polen & Byrd 2019 (J Electromyogr Kinesiol, "
+        "doi:10.1016/j.jelekin.2018.12.002): elbow-extensor co-activation rose from 5.4 to 12.0 %MVC as "
+        "flexor effort rose from 10 to 90 %MVC, a slope of ~0.083", 0, 1))
+    feedback_gain_scaling: float = field(default=0.0, metadata=_meta(
+        "", "mechanism (b), off in the paper's model: the feedback gains scale as (agonist force / "
+        "co-contraction force)^this; 1 = in proportion to the background force, the stretch reflex's "
+        "automatic gain compensation (Matthews 1986, J Physiol 374:73-90)", 0, 1))
 
 
 @dataclass(frozen=True)

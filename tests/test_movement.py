@@ -131,3 +131,29 @@ def test_impedance_probe_sees_a_viscous_field(model):
     damped = ne.flexion(model, field=ne.Field("viscous", 4.0), **kw).results["impedance"]
     assert base["r2"] > 0.95 and damped["r2"] > 0.95
     assert damped["damping_nms_per_rad"] - base["damping_nms_per_rad"] == pytest.approx(4.0, rel=0.05)
+
+
+def test_mechanisms_are_off_by_default_and_do_what_they_say(model):
+    """(a) co-contraction rising with load: both muscles' co-contraction force is
+    f_cc + gain x the agonist's load force (R / r at constant speed), and the
+    extensor's force rises; (b) gains scaling with activation: the feedback gain
+    factor is ((f_cc + load) / f_cc)^beta, and the joint gets stiffer.  Off (the
+    paper's model), neither row exists, so the kernel runs exactly as before."""
+    import neuroelbow as ne
+    from neuroelbow.movement import Field, FlexionPlan, build_inputs
+
+    plan, field = FlexionPlan(speed_deg_s=5, amplitude_deg=40), Field("load", 4.0)
+    off, _, _ = build_inputs(model.params, model.plant, plan, field)
+    assert off.control.plan_cc.size == 0 and off.control.plan_gain.size == 0
+    a = model.replace(controller={"cocontraction_load_gain": 0.083})
+    mv, _, _ = build_inputs(a.params, a.plant, plan, field)
+    k = len(mv.control.plan_angle) // 2  # mid constant phase: the plan's torque is the load (+ 0.1 N m s/rad damping)
+    load = mv.control.plan_torque[k] / 0.04
+    assert mv.control.plan_cc[k] == pytest.approx(off.control.f_cc + 0.083 * load, rel=1e-12)
+    b = model.replace(controller={"feedback_gain_scaling": 1.0})
+    mv, _, _ = build_inputs(b.params, b.plant, plan, field)
+    assert mv.control.plan_gain[k] == pytest.approx((off.control.f_cc + load) / off.control.f_cc, rel=1e-12)
+    kw = dict(speed_deg_s=5, amplitude_deg=40, trials=2, field=field, impedance=True)
+    paper, with_a, with_b = (ne.flexion(m, **kw).results for m in (model, a, b))
+    assert with_a["mean_extensor_force_n"]["mean"] > paper["mean_extensor_force_n"]["mean"] + 5.0
+    assert with_b["impedance"]["stiffness_nm_per_rad"] > 2 * paper["impedance"]["stiffness_nm_per_rad"]
