@@ -2,10 +2,12 @@ import os
 
 os.environ.setdefault("RERUN_ANALYTICS", "false")
 
+import numba
 import numpy as np
 import pytest
 
 from neuroelbow import engine
+from neuroelbow import kernels as K
 from neuroelbow.params import ModelParams
 from neuroelbow.plant import Plant
 
@@ -29,3 +31,12 @@ def plant(model):
 
 def keys_for(n, seed=0, stream=0, n_units=60):
     return engine.trial_keys(seed, stream, np.arange(n), 2, n_units)
+
+
+@numba.njit(cache=False)  # not cached: numba would not see a change of the kernel it inlines
+def v_compiled(f, q, fiso, lce, mp):
+    """kernels.ce_velocity inlined into a numba caller, as the compiled loops use it."""
+    out = np.empty(f.size)
+    for k in range(f.size):
+        out[k] = K.ce_velocity(f[k], q, fiso, lce, mp)
+    return out

@@ -2,10 +2,10 @@
 
 import dataclasses
 
-import numba
 import numpy as np
 import pytest
 
+from conftest import v_compiled
 from neuroelbow import engine
 from neuroelbow import kernels as K
 from neuroelbow import reference as R
@@ -78,13 +78,6 @@ def test_force_velocity_finite_and_c1_through_linear_condition(params, q):
     assert np.isfinite(big).all()
 
 
-@numba.njit(cache=False)  # not cached: numba would not see a change of the kernel it inlines
-def _v_compiled(f, q, fiso, lce, mp):
-    """kernels.ce_velocity as the compiled loops use it: inlined into a numba caller."""
-    out = np.empty(f.size)
-    for k in range(f.size):
-        out[k] = K.ce_velocity(f[k], q, fiso, lce, mp)
-    return out
 
 
 @pytest.mark.parametrize("q", [1e-6, 0.005, 0.05, 0.3, 1.0])
@@ -114,7 +107,7 @@ def test_force_velocity_strictly_monotonic(params, q, lce):
     # a probe (e.g. a linspace point 1 ulp from f_iso, where v rounds to 0 on both)
     f = f[np.concatenate([[True], np.diff(f) > 1e-9 * fiso])]
     assert f[0] == 0 and f[-1] > flin  # concentric, eccentric hyperbola and linear part all sampled
-    v = _v_compiled(f, q, fiso, lce, mp)
+    v = v_compiled(f, q, fiso, lce, mp)
     assert np.all(np.diff(v) > 0), (q, lce, f[np.argmin(np.diff(v))])
     assert v[f < fiso].max() < 0 < v[f > fiso].min()  # shortening below f_iso, lengthening above
     tol = 4 * np.finfo(float).eps * np.abs(v).max()

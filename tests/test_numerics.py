@@ -4,12 +4,12 @@ fast lengthening, property-based checks, and the run-time guards."""
 import dataclasses
 import math
 
-import numba
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from conftest import v_compiled
 from neuroelbow import engine
 from neuroelbow import kernels as K
 from neuroelbow import reference as R
@@ -159,13 +159,6 @@ def test_imposed_lengthening_force_does_not_chatter(params, speed_m_s, stretch_m
     assert not went_slack.any(), f"{went_slack.sum()} taut units went slack while being lengthened"
 
 
-@numba.njit(cache=False)  # not cached: numba would not see a change of the kernel it inlines
-def _v_compiled(f, q, fiso, lce, mp):
-    """kernels.ce_velocity inlined into a numba caller, as the compiled loops use it."""
-    out = np.empty(f.size)
-    for k in range(f.size):
-        out[k] = K.ce_velocity(f[k], q, fiso, lce, mp)
-    return out
 
 
 @settings(max_examples=60, deadline=None)
@@ -189,7 +182,7 @@ def test_force_velocity_properties_over_parameter_ranges(q, lce_rel, a_rel, f_ec
     # strictness is claimed at resolved separations: drop grid points within 1e-9 f_iso of
     # a probe (e.g. a linspace point 1 ulp from f_iso, where v rounds to 0 on both)
     f = f[np.concatenate([[True], np.diff(f) > 1e-9 * fiso])]
-    v = _v_compiled(f, q, fiso, lce, mp)
+    v = v_compiled(f, q, fiso, lce, mp)
     assert np.isfinite(v).all()
     assert K.ce_velocity(fiso, q, fiso, lce, mp) == 0.0
     assert np.all(np.diff(v) > 0)
