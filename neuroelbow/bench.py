@@ -23,7 +23,7 @@ import numpy as np
 from . import engine
 from . import kernels as K
 from .isometric import IsometricProtocol, run_isometric
-from .movement import realtime_factor_single_trial, realtime_flexion_inputs
+from .movement import build_inputs, realtime_flexion_inputs
 from .params import ModelParams
 from .plant import Plant, mj_step_address
 
@@ -51,7 +51,7 @@ def time_logging(repeat: int = 5) -> dict:
     from .scenarios import Field, Model, flexion
 
     model = Model()
-    plan, _, field = realtime_flexion_inputs()
+    plan, field = realtime_flexion_inputs()
     kw = dict(speed_deg_s=plan.speed_deg_s, amplitude_deg=plan.amplitude_deg, start_deg=plan.start_deg,
               field=Field(field.kind, field.level), trials=1, seed=0, detail_trial=0)
     fx = flexion(model, **kw)
@@ -68,7 +68,6 @@ def time_logging(repeat: int = 5) -> dict:
 
 
 def run_bench(log=print, repeat: int = 5, cold: bool = True) -> dict:
-    import mujoco
     from mujoco import batch as mjbatch
 
     params = ModelParams()
@@ -144,9 +143,13 @@ def run_bench(log=print, repeat: int = 5, cold: bool = True) -> dict:
         "d_speedup": t_straight / t_a,
     }
 
-    # (e) one closed-loop 20 s slow flexion
-
-    wall, sim = realtime_factor_single_trial(params, plant, repeat=repeat)
+    # (e) one closed-loop 20 s slow flexion (best of repeat, the same _best as everywhere)
+    plan, field = realtime_flexion_inputs()
+    mv, n_flex, _ = build_inputs(params, plant, plan, field)
+    fkeys = engine.trial_keys(0, engine.STREAM_FLEX, [0], 2, params.pool.n_units)
+    engine.run(params, plant, fkeys, 100, movement=mv)  # warm
+    wall = _best(lambda: engine.run(params, plant, fkeys, n_flex, movement=mv), repeat)
+    sim = n_flex * plant.dt
     out["e_flexion_wall_s"] = wall
     out["e_flexion_sim_s"] = sim
     out["e_realtime_factor"] = sim / wall

@@ -61,7 +61,7 @@ import numba
 import numpy as np
 from llvmlite import ir
 from numba import prange
-from numba.core import cgutils, types
+from numba.core import types
 from numba.extending import intrinsic
 
 from .params import ModelParams

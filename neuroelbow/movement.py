@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +28,7 @@ import numpy as np
 from . import engine
 from . import kernels as K
 from . import measures as M
-from .params import ControllerParams, ModelParams, ParameterError, bad_value
+from .params import ModelParams, ParameterError, bad_value
 from .plant import ANGLE_TOL_RAD, Plant
 
 # field name -> the kernel's FIELD_* code (its torque: kernels.field_torque, twin Field.torque)
@@ -138,9 +137,6 @@ class FlexionPlan:
         return theta, w, a
 
 
-# The controller's parameters live with the model's (params.py), so a TOML file sets
-# them and every result JSON records them.
-Controller = ControllerParams
 
 
 @dataclass(frozen=True)
@@ -467,22 +463,8 @@ def run_flexion(params: ModelParams, plant: Plant, plan: FlexionPlan, field: Fie
 
 
 def realtime_flexion_inputs():
-    """(plan, controller, field) of the benchmark's 20 s slow flexion: 30 -> 120 deg at
-    5.1 deg/s (0.5 + 0.5 + 17 + 0.5 + 1.5 s) against 1 N m."""
+    """(plan, field) of the benchmark's 20 s slow flexion: 30 -> 120 deg at 5.1 deg/s
+    (0.5 + 0.5 + 17 + 0.5 + 1.5 s) against a 1 N m load."""
     plan = FlexionPlan(start_deg=30, amplitude_deg=90, speed_deg_s=90 / 17.5, ramp_s=0.5,
                        hold_before_s=0.5, hold_after_s=1.5)
-    return plan, Controller(), Field("load", 1.0)
-
-
-def realtime_factor_single_trial(params, plant, repeat=3):
-    """Wall time of one closed-loop 20 s slow flexion (best of repeat) and its simulated time."""
-    plan, _, field = realtime_flexion_inputs()
-    mv, nsteps, _ = build_inputs(params, plant, plan, field)
-    keys = engine.trial_keys(0, engine.STREAM_FLEX, [0], 2, params.pool.n_units)
-    engine.run(params, plant, keys, 100, movement=mv)
-    best = np.inf
-    for _ in range(repeat):
-        t = time.perf_counter()
-        engine.run(params, plant, keys, nsteps, movement=mv)
-        best = min(best, time.perf_counter() - t)
-    return best, nsteps * plant.dt
+    return plan, Field("load", 1.0)

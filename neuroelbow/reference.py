@@ -156,7 +156,6 @@ def run_isometric_straightforward(params: ModelParams, plant, keys, excitation, 
     """The slow reference: for each trial, for each step, the NumPy twin over its units
     and one mujoco.mj_step.  Returns the flexor force (T, nsteps) in N."""
     from .engine import build_state
-    from . import kernels as K
 
     T = keys.shape[0]
     e_all = np.broadcast_to(np.asarray(excitation, float), (T, 2))

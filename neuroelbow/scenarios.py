@@ -20,7 +20,6 @@ the version, so :func:`replay` re-runs exactly the same thing.  The command line
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import math
@@ -34,7 +33,6 @@ from . import __version__
 from . import engine
 from .io import Terminated, write_json_atomic
 from .isometric import IsometricProtocol, resting_force_pct, run_isometric
-from .measures import mean_sd
 from .movement import DEFAULT_FIELD, DEFAULT_WINDOW_S, FIELDS, Field, FlexionPlan, build_inputs, inverse_table, run_flexion
 from .params import ModelParams, ParameterError, bad_value
 from .plant import Plant

@@ -16,8 +16,7 @@ Needs (none are Python dependencies of the project):
   the repository, and no browser is downloaded (playwright drives the system Chromium).
 
 The recordings are made by the CLI itself: ``neuroelbow flex --speed 5 --amplitude 40
---rrd FILE`` (FlexionPlan(speed_deg_s=5, amplitude_deg=40), Controller(),
-Field("load", 0.0), 10 trials, seed 0, trial 0 at full detail) and ``neuroelbow
+--rrd FILE`` (10 trials, seed 0, trial 0 at full detail) and ``neuroelbow
 isometric --excitation 20 --trials 3 --duration 3 --discard 1 --rrd FILE``; with a CLI
 that has no --rrd, the same runs go through the API.
 """
@@ -171,25 +170,15 @@ def _cli_recording(args, path: Path) -> bool:
 
 def make_flex_recording(path: Path) -> Path:
     """The recording `neuroelbow flex --speed 5 --amplitude 40 --rrd flex.rrd` writes: the
-    CLI itself when it has --rrd, else the same run through the API (FlexionPlan(speed_deg_s=5,
-    amplitude_deg=40), Controller(), Field("load", 0.0), 10 trials, seed 0, trial 0, full)."""
+    CLI itself when it has --rrd, else the same run through the API (10 trials, seed 0,
+    trial 0 at full detail)."""
     if _cli_recording(FLEX_CLI, path):
         return path
-    from neuroelbow.movement import Controller, Field, FlexionPlan, inverse_table, run_flexion
-    from neuroelbow.params import ModelParams
-    from neuroelbow.plant import Plant
-    from viz.record import write_recording
+    import neuroelbow as ne
 
-    params = ModelParams()
-    plant = Plant.load(params.plant)
-    plan, ctl, field = FlexionPlan(speed_deg_s=5.0, amplitude_deg=40.0), Controller(), Field("load", 0.0)
-    r, per, res = run_flexion(params, plant, plan, ctl, field, trials=10, seed=0, detail_trial=0)
-    info = {"scenario": "flex", "seed": 0, "trials": 10, "speed_deg_s": plan.speed_deg_s,
-            "amplitude_deg": plan.amplitude_deg, "start_deg": plan.start_deg, "resistance_nm": field.level,
-            "field": field.kind, "feedback": ctl.feedback, "cocontraction_pct_mvc": ctl.cocontraction_pct_mvc,
-            "results": r}
-    return write_recording(path, scenario="flex", res=res, trial=0, plant=plant,
-                           mvc_force_n=inverse_table(params, plant)[2], info=info, plan=plan, detail="full")
+    fx = ne.flexion(ne.Model(), speed_deg_s=5.0, amplitude_deg=40.0, field=ne.Field("load", 0.0), trials=10,
+                    seed=0, detail_trial=0)
+    return fx.record(path, detail="full")
 
 
 ISOMETRIC_CLI = ("isometric", "--excitation", "20", "--trials", "3", "--duration", "3", "--discard", "1")
@@ -200,18 +189,10 @@ def make_isometric_recording(path: Path) -> Path:
     (trial 0, full detail), or the same run through the API."""
     if _cli_recording(ISOMETRIC_CLI, path):
         return path
-    from neuroelbow.isometric import IsometricProtocol, run_isometric
-    from neuroelbow.params import ModelParams
-    from neuroelbow.plant import Plant
-    from viz.record import write_recording
+    import neuroelbow as ne
 
-    params = ModelParams()
-    plant = Plant.load(params.plant)
-    out, res = run_isometric(params, plant, excitations=[20.0],
-                             protocol=IsometricProtocol(trials=3, duration_s=3.0, discard_s=1.0), seed=0,
-                             detail_trial=0)
-    return write_recording(path, scenario="isometric", res=res, trial=0, plant=plant,
-                           mvc_force_n=out["mvc_force_n"], info=out, detail="full")
+    iso = ne.isometric(ne.Model(), excitation=[20.0], trials=3, duration_s=3.0, discard_s=1.0, seed=0, detail_trial=0)
+    return iso.record(path, detail="full")
 
 
 def main(argv=None) -> int:
