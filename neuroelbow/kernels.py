@@ -133,11 +133,19 @@ ERR_NONE, ERR_NONFINITE, ERR_RANGE, ERR_RESET = 0, 1, 2, 3
 E_CODE, E_STEP, E_VALUE, NERR = range(4)  # err[i]: code, step it happened at, offending value
 
 
+@functools.lru_cache(maxsize=16)
 def common_input_filter(cutoff_hz: float, dt: float):
     """(b, a): the common input's low-pass filter, a 2nd-order Butterworth
     (scipy.signal.butter, bilinear transform at the step dt), with b scaled so that
     unit-variance white noise in gives unit variance out (the impulse response's
-    energy, summed over 200 time constants of the cutoff, is 1)."""
+    energy, summed over 200 time constants of the cutoff, is 1).  Read-only arrays.
+
+    Designed once per (cutoff, dt) per process (lru_cache), not at every
+    build_state: the energy's dot product of ~10^4 samples is a multi-threaded
+    OpenBLAS call, and OpenBLAS's threads then spin-wait for a while, taking a core
+    from the next parallel kernel on a 2-core machine.  Designed per run, that spin
+    was what bench (b') measured as the common input's 2-thread cost (+7-20 %; +1 %
+    without it)."""
     from scipy import signal
 
     b, a = signal.butter(2, cutoff_hz, btype="low", fs=1.0 / dt)
@@ -145,7 +153,10 @@ def common_input_filter(cutoff_hz: float, dt: float):
     imp = np.zeros(n)
     imp[0] = 1.0
     h = signal.lfilter(b, a, imp)
-    return b / math.sqrt(float(np.dot(h, h))), a
+    b = b / math.sqrt(float(np.dot(h, h)))
+    b.flags.writeable = False
+    a.flags.writeable = False
+    return b, a
 
 
 def pack_params(params: ModelParams, dt: float | None = None) -> np.ndarray:
@@ -396,16 +407,17 @@ def common_pair(key, k):
 
 
 @ijit
-def common_white(keys_i, m, k, n0, n1, rho):
-    """Muscle m's white input at step k, given the pair (n0, n1) = common_pair of the
-    trial's muscle-0 key: n0 for muscle 0, rho n0 + sqrt(1 - rho^2) n1 for muscle 1
+def common_white(keys, i, m, k, n0, n1, rho):
+    """Muscle m's white input at step k, given the pair (n0, n1) = common_pair of
+    trial i's muscle-0 key: n0 for muscle 0, rho n0 + sqrt(1 - rho^2) n1 for muscle 1
     (correlation rho; 0 = independent); a further muscle m >= 2 (none in this model)
-    uses the first of its own first unit's key's pair (keys_i: the trial's (M, U) keys)."""
+    uses the first of its own first unit's key's pair (keys: (T, M, U), indexed in
+    full rather than sliced, see apply_common_input)."""
     if m == 0:
         return n0
     if m == 1:
         return n1 if rho == 0.0 else rho * n0 + math.sqrt(1.0 - rho * rho) * n1
-    return common_pair(keys_i[m, 0], k)[0]
+    return common_pair(keys[i, m, 0], k)[0]
 
 
 @ijit
@@ -426,10 +438,11 @@ def common_input_series(keys_i, m, k0, nsteps, mp):
     out = np.empty(nsteps)
     z = np.zeros(2)
     rho = mp[P_CI_RHO]
+    keys = keys_i.reshape((1,) + keys_i.shape)
     for k in range(k0 + nsteps):
         ku = np.uint64(k)
         n0, n1 = common_pair(keys_i[0, 0], ku)
-        y = biquad_step(common_white(keys_i, m, ku, n0, n1, rho), z, mp)
+        y = biquad_step(common_white(keys, 0, m, ku, n0, n1, rho), z, mp)
         if k >= k0:
             out[k - k0] = y
     return out
@@ -578,24 +591,32 @@ def ce_update(lce, v, zn, zd, dt, vmtc):
     return lce + dt * (v * zd * (zd + zn) + vmtc * zn * zn) / (zd * zd + zd * zn + zn * zn)
 
 
-@jit
-def common_excitation(i, t, dt, e, keys, ci, mp):
-    """Trial i's excitations with the common input for the step from t (docs/model.md
-    D12-1): each muscle's filter (biquad_step, written out on ci's elements) advances
-    by one white sample, and ci[i, m, 2] = clip(E_m (1 + sd y_m), 0, E_MAX).  A
-    separate, non-inlined function so that its variables do not crowd the registers
-    of muscles_step_trial's unit loops (inlined, they cost those loops ~15 %)."""
-    kstep = np.uint64(int(t / dt + 0.5))  # the step's index: the common input's counter
-    n0, n1 = common_pair(keys[i, 0, 0], kstep)
+@ijit
+def apply_common_input(i, k, e, keys, ci, mp):
+    """Trial i's excitations e (M,) with the common input for step k (docs/model.md
+    D12-1), in place: each muscle's filter (biquad_step, written out on ci's
+    elements) advances by one white sample, and e[m] = clip(E_m (1 + sd y_m), 0,
+    E_MAX), also kept in ci[i, m, 2].  Called by the trial loops (run_muscles,
+    simulate) before muscles_step_trial, so the unit kernel sees one excitation per
+    muscle either way.
+
+    Cost.  Inlined into the trial loop, where no unit loop competes for registers, and
+    indexing keys and ci in full: a slice (keys[i]) is a view, whose creation and
+    release are atomic reference-count updates on the parent array that every
+    thread's trials share, and on two threads that contended cache line cost more
+    than the filter (bench (b'))."""
+    n0, n1 = common_pair(keys[i, 0, 0], np.uint64(k))
     b0, b1, b2, a1, a2 = mp[P_CI_B0], mp[P_CI_B1], mp[P_CI_B2], mp[P_CI_A1], mp[P_CI_A2]
     sd, rho, emax = mp[P_CI_SD], mp[P_CI_RHO], mp[P_EMAX]
     for m in range(e.shape[0]):
-        x = n0 if m == 0 else common_white(keys[i], m, kstep, n0, n1, rho)
+        x = n0 if m == 0 else common_white(keys, i, m, np.uint64(k), n0, n1, rho)
         z0, z1 = ci[i, m, 0], ci[i, m, 1]
         y = b0 * x + z0
         ci[i, m, 0] = b1 * x - a1 * y + z1
         ci[i, m, 1] = b2 * x - a2 * y
-        ci[i, m, 2] = min(max(e[m] * (1.0 + sd * y), 0.0), emax)
+        em = min(max(e[m] * (1.0 + sd * y), 0.0), emax)
+        ci[i, m, 2] = em
+        e[m] = em
 
 
 @jit
@@ -618,9 +639,8 @@ def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
     nFR = 0 until its first discharge, which falls at a uniformly random phase of
     its first ISI, so units never start in lockstep.
 
-    Common input (docs/model.md D12-1, when mp[P_CI_SD] > 0): each muscle's E is
-    first replaced by E (1 + sd y), y its low-pass filtered common white input of this
-    step (common_pair, biquad_step on st.ci), clipped to [0, E_MAX], and recorded in st.ci[i, m, 2].
+    Common input (docs/model.md D12-1, when mp[P_CI_SD] > 0): the callers have
+    already replaced each muscle's E by E (1 + sd y) (apply_common_input).
 
     Contraction (docs/model.md §3): Ca2+ gamma by explicit Euler with
     tau_act/tau_rel, active state q(gamma, lce), tendon force from lse, CE velocity
@@ -639,13 +659,9 @@ def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
     slack, cmax, t_act, t_rel = mp[P_SLACK], mp[P_C], mp[P_TAU_ACT], mp[P_TAU_REL]
     t_end = t + dt
     nu = rte.shape[1]
-    ci = st.ci
-    use_ci = mp[P_CI_SD] > 0.0 and ci.shape[0] > i
-    if use_ci:  # the common synaptic input (docs/model.md D12-1), in its own call: see common_excitation
-        common_excitation(i, t, dt, e, keys, ci, mp)
     moritz = mp[P_CV_MODEL] == CV_MORITZ2005
     for m in range(rte.shape[0]):
-        em = ci[i, m, 2] if use_ci else e[m]
+        em = e[m]
         lm = lmtc[m]
         rv, kv, nv, tv, cnt, sv = rte[m], keys[i, m], n[i, m], tn[i, m], c[i, m], out_s[i, m]
         cv = mus.isi_cv[m]
@@ -733,11 +749,18 @@ def run_muscles(nsteps, dt, e, lmtc, mus, st, force_hist):
     muscles' share of the cost floor.  mus: MuscleIn; st: UnitState (updated in
     place); force_hist: (T, M, nsteps)."""
     nt = e.shape[0]
+    ci = st.ci
+    use_ci = mus.mp[P_CI_SD] > 0.0 and ci.shape[0] == nt
     for i in prange(nt):
         force = np.empty(e.shape[1])
         vzero = np.zeros(e.shape[1])
+        ei = np.empty(e.shape[1])
         for k in range(nsteps):
-            muscles_step_trial(i, k * dt, dt, e[i], lmtc[i], vzero, mus, st, force)
+            for m in range(e.shape[1]):
+                ei[m] = e[i, m]
+            if use_ci:
+                apply_common_input(i, k, ei, mus.keys, ci, mus.mp)
+            muscles_step_trial(i, k * dt, dt, ei, lmtc[i], vzero, mus, st, force)
             for m in range(e.shape[1]):
                 force_hist[i, m, k] = force[m]
 
@@ -863,7 +886,8 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
     nm = muscles.rte.shape[0]
     nu = muscles.rte.shape[1]
     nsens = max(plant.s_angle, plant.s_velocity, plant.s_torque) + 1
-    use_ci = muscles.mp[P_CI_SD] > 0.0 and state.ci.shape[0] == nt
+    ci = state.ci
+    use_ci = muscles.mp[P_CI_SD] > 0.0 and ci.shape[0] == nt
     for i in prange(nt):
         qpos = numba.carray(_f64_ptr(addrs[i, A_QPOS]), 1)
         qvel = numba.carray(_f64_ptr(addrs[i, A_QVEL]), 1)
@@ -932,6 +956,8 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
                             fpe, lm[1], control.inv_table, control.inv_l0, control.inv_dl, control.inv_df)), 0.0), 100.0)
             vm[0] = -plant.r_flex * om  # dl_mtc/dt over the step, at the step's joint speed
             vm[1] = plant.r_ext * om
+            if use_ci:  # the common synaptic input (docs/model.md D12-1): e becomes what the units receive
+                apply_common_input(i, k, e, muscles.keys, ci, muscles.mp)
             muscles_step_trial(i, t, dt, e, lm, vm, muscles, state, force)
             if multi:
                 tres = field_torque_of(control.cond_field_kind[cnd], control.cond_field_level[cnd],
@@ -944,12 +970,8 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
             _call_mj_step(plant.mj_step, plant.model, addrs[i, A_DATA])
             hist[i, CH_F_FLEX, k] = force[0]
             hist[i, CH_F_EXT, k] = force[1]
-            if use_ci:  # what the units received, the common input included
-                hist[i, CH_E_FLEX, k] = state.ci[i, 0, 2]
-                hist[i, CH_E_EXT, k] = state.ci[i, 1, 2]
-            else:
-                hist[i, CH_E_FLEX, k] = e[0]
-                hist[i, CH_E_EXT, k] = e[1]
+            hist[i, CH_E_FLEX, k] = e[0]  # what the units received, the common input included
+            hist[i, CH_E_EXT, k] = e[1]
             hist[i, CH_ANGLE, k] = sdata[plant.s_angle]
             hist[i, CH_VEL, k] = sdata[plant.s_velocity]
             hist[i, CH_TORQUE, k] = sdata[plant.s_torque]
