@@ -207,8 +207,8 @@ def run_bench(log=print, repeat: int = 5, cold: bool = True, studies: bool = Tru
         f"({100 * (t_mus_ci / t_mus - 1):+.1f} %), common-drive set {t_mus_cd:.3f} s "
         f"({100 * (t_mus_cd / t_mus - 1):+.1f} %)")
     # the same ratio on one thread, off and on alternately, as the median of the pairs:
-    # the cost per trial-step without the two threads' scheduling on a shared 2-core host
-    # (whose run-to-run noise, ~10 %, is the size of the effect)
+    # the cost per trial-step with a core to spare (on 2 threads, anything else that
+    # takes a core of a shared 2-core host, such as a spinning BLAS pool, shows too)
     nthreads = K.numba.get_num_threads()
     K.numba.set_num_threads(1)
     try:

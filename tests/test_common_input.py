@@ -68,6 +68,23 @@ def test_kernel_adds_the_documented_common_input(plant):
     assert (res.channel("flexor_excitation")[1] == 100.0).any()
 
 
+def test_filter_is_designed_once_per_process(plant):
+    """Building the state again for the same cutoff and dt reuses the filter: its
+    design ends in a multi-threaded BLAS dot product, whose spinning worker threads
+    took a core from the next parallel kernel when every run designed it again
+    (docs/model.md D12-1; README, the common input's cost)."""
+    p = ModelParams.from_dict({"pool": CI})
+    K.pack_params(p, plant.dt)
+    before = K.common_input_filter.cache_info()
+    keys = keys_for(2, seed=5)
+    for _ in range(3):
+        engine.build_state(p, keys, np.full((2, 2), 10.0), np.full((2, 2), p.muscle.l_mtc_ref_m), dt=plant.dt)
+    after = K.common_input_filter.cache_info()
+    assert after.misses == before.misses and after.hits == before.hits + 3
+    b, a = K.common_input_filter(p.pool.common_input_cutoff_hz, plant.dt)
+    assert not b.flags.writeable and not a.flags.writeable  # shared: no caller may change it
+
+
 def test_common_input_spectrum_below_its_cutoff():
     """A 2nd-order Butterworth low-pass of white noise puts the fraction
     int_0^fc df / (1 + (f/fc)^4) / int_0^inf ... = 0.7806 of its power below the
