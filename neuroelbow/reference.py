@@ -43,11 +43,59 @@ def std_normal(key, counter):
 
 
 IDX_PHASE = np.uint64(1 << 62)  # first-discharge phases: draw indices [2**62, 2**63)
+IDX_COMMON = np.uint64(1 << 63)  # the common synaptic input: [2**63, 2**64), two draws per step
+E_MAX = 100.0  # the excitation's bound (the maximal voluntary drive)
 
 
 def phase_uniform(key, counter):
     with np.errstate(over="ignore"):
         return uniform01(key, IDX_PHASE + np.asarray(counter, np.uint64))
+
+
+def isi_cv(drive, p: ModelParams):
+    """The ISI CV of units driven drive = E - RTE above threshold (docs/model.md
+    D12-2): pool.isi_cv for "constant"; for "moritz2005" floor + excess
+    exp(-drive / decay), and 0 when pool.isi_cv is 0 (discharge noise off)."""
+    pool = p.pool
+    if pool.isi_cv_model == "constant" or pool.isi_cv == 0.0:
+        return np.full(np.shape(drive), pool.isi_cv)
+    return pool.isi_cv_floor + pool.isi_cv_excess * np.exp(-np.asarray(drive, float) / pool.isi_cv_decay_e)
+
+
+class CommonInput:
+    """The common synaptic input of one trial (docs/model.md D12-1), step by step:
+    2nd-order Butterworth low-pass at pool.common_input_cutoff_hz (scipy.signal.butter
+    at dt, b scaled to unit output variance by the impulse response's energy over
+    200 time constants), direct form II transposed from rest, fed with sqrt(12) (u -
+    1/2) on draws IDX_COMMON + 2k (flexor) and + 2k + 1 (the extensor's, mixed with
+    the flexor's by the correlation) of the trial's flexor first-unit key."""
+
+    def __init__(self, p: ModelParams, key, dt: float):
+        from scipy import signal
+
+        pool = p.pool
+        b, a = signal.butter(2, pool.common_input_cutoff_hz, btype="low", fs=1.0 / dt)
+        n = int(math.ceil(200.0 / (2.0 * math.pi * pool.common_input_cutoff_hz * dt)))
+        imp = np.zeros(n)
+        imp[0] = 1.0
+        h = signal.lfilter(b, a, imp)
+        self.b, self.a = b / math.sqrt(float(np.dot(h, h))), a
+        self.key, self.sd, self.rho = np.uint64(key), pool.common_input_sd, pool.common_input_correlation
+        self.z = np.zeros((2, 2))
+
+    def excitation(self, k: int, e):
+        """The two muscles' excitations E (1 + sd y) at step k, clipped to [0, E_MAX]."""
+        u = uniform01(self.key, IDX_COMMON + np.uint64(2 * k) + np.arange(2, dtype=np.uint64))
+        n0, n1 = math.sqrt(12.0) * (u - 0.5)
+        x = (n0, n1 if self.rho == 0.0 else self.rho * n0 + math.sqrt(1.0 - self.rho * self.rho) * n1)
+        (b0, b1, b2), (_, a1, a2) = self.b, self.a
+        out = np.empty(2)
+        for m in range(2):
+            z0, z1 = self.z[m]
+            y = b0 * x[m] + z0
+            self.z[m] = b1 * x[m] - a1 * y + z1, b2 * x[m] - a2 * y
+            out[m] = min(max(e[m] * (1.0 + self.sd * y), 0.0), E_MAX)
+        return out
 
 
 def force_length(lce, p: ModelParams):
@@ -126,7 +174,8 @@ class Twin:
                 break
             xi = std_normal(self.keys[fire], c[fire])
             c[fire] += np.uint64(1)
-            isi = np.maximum((1.0 + pool.isi_cv * xi) / fr[fire], pool.refractory_s)
+            cv = isi_cv(np.broadcast_to(e, fr.shape)[fire] - np.broadcast_to(self.rte, fr.shape)[fire], p)
+            isi = np.maximum((1.0 + cv * xi) / fr[fire], pool.refractory_s)
             n[fire] = 0.5 / (isi * pool.max_rate_pps)
             tn[fire] += isi
             spiked[fire] = 1
@@ -154,7 +203,8 @@ class Twin:
 
 def run_isometric_straightforward(params: ModelParams, plant, keys, excitation, nsteps):
     """The slow reference: for each trial, for each step, the NumPy twin over its units
-    and one mujoco.mj_step.  Returns the flexor force (T, nsteps) in N."""
+    and one mujoco.mj_step, with the common input (CommonInput) when
+    pool.common_input_sd > 0.  Returns the flexor force (T, nsteps) in N."""
     from .engine import build_state
 
     T = keys.shape[0]
@@ -169,8 +219,9 @@ def run_isometric_straightforward(params: ModelParams, plant, keys, excitation, 
         twin = Twin(params, rte, fmax, kse, keys[i])
         d = trials.datas[i]
         g, l, n, tn, c = st.g[i], st.l[i], st.n[i], st.tn[i], st.c[i]
-        e = e_all[i][:, None]
+        ci = CommonInput(params, keys[i, 0, 0], plant.dt) if params.pool.common_input_sd > 0 else None
         for k in range(nsteps):
+            e = (ci.excitation(k, e_all[i]) if ci is not None else e_all[i])[:, None]
             th = d.qpos[0]
             lm = np.array([[lref - r_f * (th - theta_ref)], [lref + r_e * (th - theta_ref)]])
             om = d.qvel[0]  # the held joint creeps a little: its l_mtc rate, as the kernel passes it

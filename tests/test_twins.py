@@ -192,6 +192,36 @@ def test_fused_isometric_loop_matches_straightforward(params, plant):
     assert rel.max() <= (params.pool.n_units - 1) * EPS, rel.max()
 
 
+def test_common_drive_isometric_matches_straightforward(plant):
+    """The same comparison with the common synaptic input and the Moritz 2005 ISI CV
+    on (the common-drive set, its two muscles' inputs correlated 0.5 so the mixing
+    path runs too): reference.CommonInput re-derives the filter, the counter-based
+    white input and the clip, reference.isi_cv the drive-dependent CV.  Both give
+    the units the same excitations, so the bound is the previous test's: the order
+    of summing the unit forces, (U - 1) eps relative per sample."""
+    from neuroelbow import paramsets
+
+    base = paramsets.load_named("common-drive")
+    p = dataclasses.replace(base, pool=dataclasses.replace(base.pool, common_input_correlation=0.5))
+    assert p.pool.common_input_sd > 0 and p.pool.isi_cv_model == "moritz2005"
+    keys = engine.trial_keys(7, engine.STREAM_LEVELS, np.arange(3), 2, p.pool.n_units)
+    ex = np.array([[20.0, 5.0], [60.0, 0.0], [3.0, 40.0]])
+    nsteps = 1000
+    res = engine.run(p, plant, keys, nsteps, excitation=ex)
+    ref = R.run_isometric_straightforward(p, plant, keys, ex, nsteps)
+    fused = res.channel("flexor_force_n")
+    assert (ref > 0).all()
+    # the common input moved the flexor's excitation (else this test would be the previous one)
+    assert np.ptp(res.channel("flexor_excitation")[0]) > 0.01
+    rel = np.abs(fused - ref) / ref
+    assert rel.max() <= (p.pool.n_units - 1) * EPS, rel.max()
+    # and what each muscle's units received, bit for bit
+    ci = R.CommonInput(p, keys[0, 0, 0], plant.dt)
+    twin_e = np.array([ci.excitation(k, ex[0]) for k in range(nsteps)])
+    np.testing.assert_array_equal(res.channel("flexor_excitation")[0], twin_e[:, 0])
+    np.testing.assert_array_equal(res.channel("extensor_excitation")[0], twin_e[:, 1])
+
+
 @pytest.mark.parametrize("vertical", [True, False])
 def test_gravity_torque_matches_mujoco(vertical):
     """Plant.gravity_torque_nm against MuJoCo's own gravity: -qfrc_bias after mj_forward
