@@ -492,6 +492,16 @@ ATTRIBUTION = {
     "flexor_noise_only": dict(isi_cv=("cv", 0.0)),
     "extensor_noise_only": dict(isi_cv=(0.0, "cv")),
 }
+# and, where the model has a common synaptic input (pool.common_input_sd > 0), the
+# same seeds without it: its ISI noise kept, and no noise at all.  The variants above
+# keep the common input (rate_mode's Hill-only units still receive it), so there
+# noise_share_of_speed_variance is the discharge noise's share on top of the common
+# input, and common_input_share_of_speed_variance (1 - var(no_common_input) /
+# var(full)) the common input's
+ATTRIBUTION_COMMON_INPUT = {
+    "no_common_input": dict(),
+    "no_noise": dict(isi_cv=(0.0, 0.0)),
+}
 
 
 def attribution(params, plant, mv, keys, nsteps, plan, window_s, full_res) -> dict:
@@ -501,7 +511,9 @@ def attribution(params, plant, mv, keys, nsteps, plan, window_s, full_res) -> di
     share is 1 - mean var(no_isi_noise) / mean var(full) over the trials (the
     fraction of the speed's variance in the window that discharge noise adds) and
     its SD is that of 1 - var(no_isi_noise)_j / var(full)_j across trial pairs j.
-    It can be negative, where noise breaks up a larger deterministic oscillation."""
+    It can be negative, where noise breaks up a larger deterministic oscillation.
+    With a common synaptic input, also the ATTRIBUTION_COMMON_INPUT variants and
+    "common_input_share_of_speed_variance" (the same, against no_common_input)."""
     cv = params.pool.isi_cv
 
     def cvs(win):
@@ -510,16 +522,26 @@ def attribution(params, plant, mv, keys, nsteps, plan, window_s, full_res) -> di
     full = speed_windows(full_res, plan, window_s)
     out = {"full": cvs(full)}
     var = {"full": full.var(axis=1)}
-    for name, kw in ATTRIBUTION.items():
+    runs = [(name, params, kw) for name, kw in ATTRIBUTION.items()]
+    if params.pool.common_input_sd > 0:
+        runs += [(name, dataclasses.replace(params, pool=dataclasses.replace(params.pool, common_input_sd=0.0)), kw)
+                 for name, kw in ATTRIBUTION_COMMON_INPUT.items()]
+    for name, p, kw in runs:
         kw = {k: tuple(cv if x == "cv" else x for x in v) for k, v in kw.items()}
-        res = engine.run(params, plant, keys, nsteps, movement=mv, **kw)
+        res = engine.run(p, plant, keys, nsteps, movement=mv, **kw)
         win = speed_windows(res, plan, window_s)
         out[name] = cvs(win)
         var[name] = win.var(axis=1)
-    share_j = 1.0 - var["no_isi_noise"] / var["full"]
-    share = {"mean": float(1.0 - var["no_isi_noise"].mean() / var["full"].mean()),
-             "sd": float(share_j.std(ddof=1)) if share_j.size > 1 else None}
-    return {"cv_speed_pct": out, "noise_share_of_speed_variance": share}
+
+    def share(without):
+        share_j = 1.0 - var[without] / var["full"]
+        return {"mean": float(1.0 - var[without].mean() / var["full"].mean()),
+                "sd": float(share_j.std(ddof=1)) if share_j.size > 1 else None}
+
+    att = {"cv_speed_pct": out, "noise_share_of_speed_variance": share("no_isi_noise")}
+    if "no_common_input" in var:
+        att["common_input_share_of_speed_variance"] = share("no_common_input")
+    return att
 
 
 # the impedance probe: a raised-cosine torque pulse (impedance.pulse_torque) 0.2 s into

@@ -76,9 +76,14 @@ def _attribution_lines(label: str, r: dict) -> list[str]:
     cv = att["cv_speed_pct"]
     share = att["noise_share_of_speed_variance"]
     parts = ", ".join(f"{k} {'n/a' if v['mean'] is None else format(v['mean'], '.1f')}" for k, v in cv.items())
-    return out + [f"  {label} CV of speed (%) by source: {parts}; discharge noise makes "
-                  f"{100 * share['mean']:.0f} % of the speed variance (SD across trials "
-                  f"{_sd(share['sd'] and 100 * share['sd'], '.0f')} %)"]
+    lines = [f"  {label} CV of speed (%) by source: {parts}; discharge noise makes "
+             f"{100 * share['mean']:.0f} % of the speed variance (SD across trials "
+             f"{_sd(share['sd'] and 100 * share['sd'], '.0f')} %)"]
+    ci = att.get("common_input_share_of_speed_variance")
+    if ci:
+        lines.append(f"  {label} the common synaptic input makes {100 * ci['mean']:.0f} % of the speed variance "
+                     f"(SD across trials {_sd(ci['sd'] and 100 * ci['sd'], '.0f')} %)")
+    return out + lines
 
 
 def flex_table(run: dict) -> str:

@@ -265,7 +265,8 @@ def validate_sweep_inputs(inputs: dict) -> dict:
 # ======================================================================================
 def _flat(prefix_row: dict, measures: dict) -> dict:
     """{"k": {"mean", "sd"}} -> {"k": mean, "k_sd": sd}, after prefix_row; a flexion's
-    attribution becomes cv_speed_pct_<variant>[_sd] and noise_share_of_speed_variance[_sd]."""
+    attribution becomes cv_speed_pct_<variant>[_sd] and noise_share_of_speed_variance[_sd]
+    (and common_input_share_of_speed_variance[_sd] with a common input)."""
     row = dict(prefix_row)
     measures = dict(measures)
     att = measures.pop("attribution", None)
@@ -277,6 +278,8 @@ def _flat(prefix_row: dict, measures: dict) -> dict:
         for variant, ms in att["cv_speed_pct"].items():
             measures[f"cv_speed_pct_{variant}"] = ms
         measures["noise_share_of_speed_variance"] = att["noise_share_of_speed_variance"]
+        if "common_input_share_of_speed_variance" in att:
+            measures["common_input_share_of_speed_variance"] = att["common_input_share_of_speed_variance"]
     for k, v in measures.items():
         if isinstance(v, dict) and set(v) == {"mean", "sd"}:
             row[k] = v["mean"]

@@ -98,6 +98,29 @@ def test_field_torques_follow_their_formulas(model, kind, level):
     np.testing.assert_allclose(f.damping_nms_per_rad(w), -slope, rtol=1e-6, atol=1e-9)
 
 
+def test_attribution_with_common_input_names_its_runs(model):
+    """With a common synaptic input the attribution also runs the seeds without it:
+    no_common_input is exactly a run with common_input_sd = 0 (ISI noise kept),
+    no_noise one with neither, and the common input's share is computed against
+    no_common_input as the discharge noise's is against no_isi_noise."""
+    import neuroelbow as ne
+
+    kw = dict(speed_deg_s=10, amplitude_deg=40, trials=3, seed=4)
+    ci = model.replace(pool={"common_input_sd": 0.05})
+    att = ne.flexion(ci, attribution=True, **kw).results["attribution"]
+    cv = att["cv_speed_pct"]
+    assert set(cv) == {"full", "no_isi_noise", "rate_mode", "flexor_noise_only", "extensor_noise_only",
+                       "no_common_input", "no_noise"}
+    assert cv["no_common_input"] == ne.flexion(model, **kw).results["cv_speed_pct"]
+    assert cv["no_noise"] == ne.flexion(model.replace(pool={"isi_cv": 0.0}), **kw).results["cv_speed_pct"]
+    assert cv["no_isi_noise"] == ne.flexion(ci.replace(pool={"isi_cv": 0.0}), **kw).results["cv_speed_pct"]
+    share = att["common_input_share_of_speed_variance"]
+    assert share["mean"] is not None and share["mean"] < 1.0
+    # without a common input the variants and the share are not there
+    plain = ne.flexion(model, attribution=True, **kw).results["attribution"]
+    assert "common_input_share_of_speed_variance" not in plain and "no_common_input" not in plain["cv_speed_pct"]
+
+
 def test_attribution_variants_are_the_runs_they_name(model):
     """no_isi_noise is exactly a run with pool.isi_cv = 0 (same seeds), and where the
     model has no discharge noise at all the noise's share is exactly 0."""
