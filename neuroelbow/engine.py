@@ -141,7 +141,7 @@ def build_state(params: ModelParams, keys: np.ndarray, e_init: np.ndarray, lmtc:
     c = np.ones((T, M, U), dtype=np.uint64)  # draw 0 was the phase
     st = State(g=g.copy(), l=lce.reshape(T, M, U), n=n.copy(), tn=tn, c=c,
                out_f=np.zeros((T, M, U)), out_q=np.zeros((T, M, U)),
-               out_s=np.zeros((T, M, U), dtype=np.uint8), ci=np.zeros((T, M, 3)))
+               out_s=np.zeros((T, M, U), dtype=np.uint8), ci=np.zeros((T, M, 2)))
     return st, (rte, fmax, kse), mp
 
 

@@ -223,16 +223,14 @@ class MuscleIn(NamedTuple):
     rate_mode: np.ndarray  # (M,) uint8: 1 = no discharges, each unit held at its mean stimulation
 
 
-_NO_CI = np.zeros((0, 2, 3))  # UnitState.ci when the common input is off (never touched)
+_NO_CI = np.zeros((0, 2, 2))  # UnitState.ci when the common input is off (never touched)
 
 
 class UnitState(NamedTuple):
     """Per-unit state, each (T, M, U), updated in place: the first five carry over
-    from step to step, out_* are what the last step produced.  ci (T, M, 3): each
-    muscle's common-input filter state (two biquad registers) and the excitation
-    its units received in the last step (E with the common input, clipped to
-    [0, E_MAX]); only read and written when mp[P_CI_SD] > 0 (engine.build_state
-    always allocates it)."""
+    from step to step, out_* are what the last step produced.  ci (T, M, 2): each
+    muscle's common-input filter state (two biquad registers); only read and
+    written when mp[P_CI_SD] > 0 (engine.build_state always allocates it)."""
 
     g: np.ndarray  # Ca2+ concentration gamma (mol/l)
     l: np.ndarray  # CE length lce (m)
@@ -242,7 +240,7 @@ class UnitState(NamedTuple):
     out_f: np.ndarray  # tendon force (N)
     out_q: np.ndarray  # active state q
     out_s: np.ndarray  # uint8: discharged in the step
-    ci: np.ndarray = _NO_CI  # (T, M, 3) common-input filter state and effective excitation
+    ci: np.ndarray = _NO_CI  # (T, M, 2) common-input filter state
 
 
 # placeholders of ControlIn's arrays for controllers that do not use them (never
@@ -411,8 +409,7 @@ def common_white(keys, i, m, k, n0, n1, rho):
     """Muscle m's white input at step k, given the pair (n0, n1) = common_pair of
     trial i's muscle-0 key: n0 for muscle 0, rho n0 + sqrt(1 - rho^2) n1 for muscle 1
     (correlation rho; 0 = independent); a further muscle m >= 2 (none in this model)
-    uses the first of its own first unit's key's pair (keys: (T, M, U), indexed in
-    full rather than sliced, see apply_common_input)."""
+    uses the first of its own first unit's key's pair (keys: (T, M, U))."""
     if m == 0:
         return n0
     if m == 1:
@@ -596,15 +593,12 @@ def apply_common_input(i, k, e, keys, ci, mp):
     """Trial i's excitations e (M,) with the common input for step k (docs/model.md
     D12-1), in place: each muscle's filter (biquad_step, written out on ci's
     elements) advances by one white sample, and e[m] = clip(E_m (1 + sd y_m), 0,
-    E_MAX), also kept in ci[i, m, 2].  Called by the trial loops (run_muscles,
-    simulate) before muscles_step_trial, so the unit kernel sees one excitation per
-    muscle either way.
-
-    Cost.  Inlined into the trial loop, where no unit loop competes for registers, and
-    indexing keys and ci in full: a slice (keys[i]) is a view, whose creation and
-    release are atomic reference-count updates on the parent array that every
-    thread's trials share, and on two threads that contended cache line cost more
-    than the filter (bench (b'))."""
+    E_MAX).  Called by the trial loops (run_muscles, simulate) before
+    muscles_step_trial, so the unit kernel sees one excitation per muscle either
+    way.  Inlined into the trial loop, where no unit loop competes for registers;
+    keys and ci are indexed in full rather than sliced (no per-step views).  Its
+    cost, bench (b'): ~+0.5 % of the muscle kernel (the filter's design, not this,
+    was the earlier 2-thread cost: see common_input_filter)."""
     n0, n1 = common_pair(keys[i, 0, 0], np.uint64(k))
     b0, b1, b2, a1, a2 = mp[P_CI_B0], mp[P_CI_B1], mp[P_CI_B2], mp[P_CI_A1], mp[P_CI_A2]
     sd, rho, emax = mp[P_CI_SD], mp[P_CI_RHO], mp[P_EMAX]
@@ -614,9 +608,7 @@ def apply_common_input(i, k, e, keys, ci, mp):
         y = b0 * x + z0
         ci[i, m, 0] = b1 * x - a1 * y + z1
         ci[i, m, 1] = b2 * x - a2 * y
-        em = min(max(e[m] * (1.0 + sd * y), 0.0), emax)
-        ci[i, m, 2] = em
-        e[m] = em
+        e[m] = min(max(e[m] * (1.0 + sd * y), 0.0), emax)
 
 
 @jit
@@ -738,7 +730,7 @@ def step_muscles(t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn, c,
     discharge time, s; inf = not recruited), c (draw counter, uint64),
     out_f (tendon force, N), out_q (active state), out_s (discharged, uint8): (T, M, U)."""
     mus = MuscleIn(rte, fmax, kse, keys, mp, np.full(rte.shape[0], mp[P_CV]), np.zeros(rte.shape[0], np.uint8))
-    st = UnitState(g, l, n, tn, c, out_f, out_q, out_s, np.zeros((0, e.shape[1], 3)))  # no common input here
+    st = UnitState(g, l, n, tn, c, out_f, out_q, out_s, np.zeros((0, e.shape[1], 2)))  # no common input here
     for i in prange(e.shape[0]):
         muscles_step_trial(i, t, dt, e[i], lmtc[i], np.zeros(e.shape[1]), mus, st, force[i])
 
