@@ -258,11 +258,45 @@ def _noise_free(params: ModelParams) -> ModelParams:
     return dataclasses.replace(params, pool=dataclasses.replace(params.pool, isi_cv=0.0, common_input_sd=0.0))
 
 
+class _InternalModel:
+    """The controller's internal model along a plan: the noise-free muscles (no ISI
+    noise, no common input), every unit stimulated at its noise-free mean rate (rate
+    mode), their CE and tendon moving with the planned l_mtc (m) and its rate (m/s)."""
+
+    def __init__(self, params, plant, theta, w, dt):
+        self.params = _noise_free(params)
+        self.dt = dt
+        r_f, r_e = plant.moment_arms_m
+        th_ref = math.radians(self.params.plant.theta_ref_deg)
+        lref = self.params.muscle.l_mtc_ref_m
+        self.lm = np.stack([lref - r_f * (theta - th_ref), lref + r_e * (theta - th_ref)], axis=1)
+        self.vm = np.stack([-r_f * w, r_e * w], axis=1)
+
+    def start(self, e0):
+        """A fresh state in equilibrium at excitations e0 (2,) and the plan's first length."""
+        keys = np.zeros((1, 2, self.params.pool.n_units), np.uint64)  # rate mode draws nothing
+        st, (rte, fmax, kse), mp = engine.build_state(self.params, keys, np.asarray(e0, float)[None, :],
+                                                      self.lm[:1])
+        mus = K.conform(K.MuscleIn(rte=rte, fmax=fmax, kse=kse, keys=keys, mp=mp, isi_cv=np.zeros(2),
+                                   rate_mode=np.ones(2, np.uint8)))
+        return mus, st
+
+    def forces(self, E, run=None, k0=0):
+        """(len(E), 2) forces (N) with excitations E (len(E), 2) from step k0 on, from
+        run = (mus, st) (a fresh start at E[0] if None; the state advances in place)."""
+        mus, st = run if run is not None else self.start(E[0])
+        k1 = k0 + E.shape[0]
+        F = np.empty((E.shape[0], 2))
+        K.run_muscles_along(self.dt, np.ascontiguousarray(E), np.ascontiguousarray(self.lm[k0:k1]),
+                            np.ascontiguousarray(self.vm[k0:k1]), mus, st, F)
+        return F
+
+
 def feedforward_excitation(params, plant, theta, w, f_need, *, lead_s=FF_LEAD_S, gain=FF_GAIN,
-                           cutoff_hz=FF_CUTOFF_HZ, iterations=FF_ITERATIONS):
+                           cutoff_hz=FF_CUTOFF_HZ, iterations=FF_ITERATIONS, dt=None):
     """Excitations (nsteps, 2) that make the noise-free muscles deliver the forces
     f_need (nsteps, 2: flexor, extensor, N) along the planned angle theta (rad) and
-    speed w (rad/s).
+    speed w (rad/s), sampled at dt (s; default plant.dt).
 
     The internal model is the muscle model itself without its noise: every unit
     stimulated at its noise-free mean rate (rate mode), its CE and tendon moving
@@ -278,32 +312,32 @@ def feedforward_excitation(params, plant, theta, w, f_need, *, lead_s=FF_LEAD_S,
 
     What it cannot remove: a unit is recruited at its minimum rate, so the static
     force jumps at each threshold (0.4 N for the smallest unit, ~9 N at 300 N), and
-    a force inside such a step is not held by any steady excitation.
+    a force inside such a step is not held by any steady excitation
+    (cocontraction_schedule works around the steps).
 
     Returns (E, info): info = {"iterations", "residual_force_error_n"} (the largest
     low-passed force error of the internal model with E)."""
+    E, _, info = _learn_excitation(params, plant, theta, w, f_need, lead_s=lead_s, gain=gain,
+                                   cutoff_hz=cutoff_hz, iterations=iterations, dt=dt)
+    return E, info
+
+
+def _learn_excitation(params, plant, theta, w, f_need, *, lead_s=FF_LEAD_S, gain=FF_GAIN,
+                      cutoff_hz=FF_CUTOFF_HZ, iterations=FF_ITERATIONS, dt=None):
+    """feedforward_excitation's learning: (E, the internal model's forces with E, info)."""
     from scipy import signal
 
+    dt = plant.dt if dt is None else dt
     # the internal model is noise-free: no common synaptic input either
-    params = _noise_free(params)
-    dt = plant.dt
-    table, grid, _ = inverse_table(params, plant)
-    r_f, r_e = plant.moment_arms_m
-    th_ref = math.radians(params.plant.theta_ref_deg)
-    lref = params.muscle.l_mtc_ref_m
-    lm = np.stack([lref - r_f * (theta - th_ref), lref + r_e * (theta - th_ref)], axis=1)
-    vm = np.stack([-r_f * w, r_e * w], axis=1)
+    model = _InternalModel(params, plant, theta, w, dt)
+    table, grid, _ = inverse_table(model.params, plant)
+    lm = model.lm
     e_target = _einv(f_need, lm, table, grid)
     E = e_target.copy()
     d = max(1, int(round(lead_s / dt)))
     sos = signal.butter(2, cutoff_hz, fs=1.0 / dt, output="sos")
-    keys = np.zeros((1, 2, params.pool.n_units), np.uint64)  # rate mode draws nothing
-    F = np.empty_like(E)
     for it in range(iterations + 1):
-        st, (rte, fmax, kse), mp = engine.build_state(params, keys, E[:1], lm[:1])
-        mus = K.conform(K.MuscleIn(rte=rte, fmax=fmax, kse=kse, keys=keys, mp=mp, isi_cv=np.zeros(2),
-                                   rate_mode=np.ones(2, np.uint8)))
-        K.run_muscles_along(dt, np.ascontiguousarray(E), lm, vm, mus, st, F)
+        F = model.forces(E)
         if it == iterations:
             break
         dE = signal.sosfiltfilt(sos, e_target - _einv(F, lm, table, grid), axis=0)
@@ -311,7 +345,95 @@ def feedforward_excitation(params, plant, theta, w, f_need, *, lead_s=FF_LEAD_S,
         E[-d:] += gain * dE[-1:]
         np.clip(E, 0.0, 100.0, out=E)
     err = float(np.abs(signal.sosfiltfilt(sos, f_need - F, axis=0)).max())
-    return E, {"iterations": iterations, "residual_force_error_n": err}
+    return E, F, {"iterations": iterations, "residual_force_error_n": err}
+
+
+# The co-contraction schedule (cocontraction_schedule; docs/model.md §6.3.2).  The
+# levels: FF_CC_LEVELS evenly over +-controller.cocontraction_span_pct of the
+# co-contraction (9 over +-10 %: steps of 2.5 %, ~1 N at the default 39 N, finer than
+# the ~1.6 N rate-coded range between two recruitment steps there).  A level is chosen
+# every FF_CC_SEGMENT_S (a sixth of the 3 s CV window, so the accumulated impulse is
+# corrected several times within any window, and longer than a switch's force
+# transient); a switch ramps the excitations over FF_CC_CROSSFADE_S (about the
+# activation's rise) and must cancel FF_CC_SWITCH_NMS more impulse than staying (small
+# against the ~0.027 N m s a 5 % mean-speed error at 2 deg/s accumulates in 3 s).
+FF_CC_LEVELS = 9
+FF_CC_SEGMENT_S = 0.5
+FF_CC_CROSSFADE_S = 0.1
+FF_CC_SWITCH_NMS = 0.001
+
+
+def cocontraction_schedule(params, plant, theta, w, tau, cc, span_pct, dt=None):
+    """Excitations (nsteps, 2) for the plan's torque tau (N m) above a co-contraction
+    that varies within +-span_pct % of cc (N, scalar or per step), so that the
+    internal model's accumulated torque error stays near zero (plan sampled at dt,
+    s; default plant.dt).
+
+    Why: a unit is recruited at its minimum rate, so each muscle's force steps at
+    every recruitment threshold; near the default co-contraction (39 N) a step
+    (~2.4 N) is wider than the rate-coded range between two steps (~1.6 N), and no
+    steady excitation gives a force inside one.  With a fixed co-contraction the
+    internal model's joint torque errs by up to ~0.03 N m for seconds (0.8 N of
+    muscle force), and at 2 deg/s, where the co-contracted muscles' force-velocity
+    damping is ~5 N m s/rad, the arm's mean speed over a 3 s window by up to 12 %.
+    Moving both muscles' forces together moves each across its own steps, and
+    somewhere within +-10 % of the co-contraction both are in range.
+
+    How: learn the excitations (feedforward_excitation) at FF_CC_LEVELS levels of
+    co-contraction, each with its own torque error along the plan; then run the
+    internal model once more, and every FF_CC_SEGMENT_S choose the level whose own
+    torque impulse over the next segment best cancels the impulse the run has
+    accumulated so far (error feedback: the rule of a delta-sigma modulator, Inose,
+    Yasuda & Murakami 1962), crossfading the excitations over FF_CC_CROSSFADE_S at a
+    switch.  The accumulated error is the run's own, transients of the switches
+    included, so they are corrected by the next choices.  With the damping-dominated
+    arm the accumulated torque impulse is, over the damping, the angle's lag behind
+    the plan: keeping it near zero keeps the arm on the plan.
+
+    Returns (E, info): info = {"iterations", "cocontraction_levels",
+    "cocontraction_switches", "torque_impulse_error_max_nms"} (the largest
+    accumulated torque error of the internal model's run)."""
+    r_f, r_e = plant.moment_arms_m
+    dt = plant.dt if dt is None else dt
+    n = tau.size
+    ccs = np.broadcast_to(cc, tau.shape)
+    model = _InternalModel(params, plant, theta, w, dt)
+    factors = 1.0 + span_pct / 100.0 * np.linspace(-1.0, 1.0, FF_CC_LEVELS)
+
+    def torque_error(F, k0=0):  # the internal model's joint torque less the plan's (N m), from step k0
+        return r_f * F[:, 0] - r_e * F[:, 1] - tau[k0:k0 + F.shape[0]]
+
+    levels, errors = [], []
+    for fac in factors:
+        f_need = np.stack([fac * ccs + np.maximum(tau, 0.0) / r_f, fac * ccs + np.maximum(-tau, 0.0) / r_e], axis=1)
+        E_j, F_j, info = _learn_excitation(params, plant, theta, w, f_need, dt=dt)
+        levels.append(E_j)
+        errors.append(torque_error(F_j))
+    seg = max(1, int(round(FF_CC_SEGMENT_S / dt)))
+    xf = max(1, int(round(FF_CC_CROSSFADE_S / dt)))
+    starts = np.arange(0, n, seg)
+    # each level's own torque impulse (N m s) over each segment
+    own = np.stack([np.add.reduceat(e, starts) * dt for e in errors])
+    cur = FF_CC_LEVELS // 2  # the nominal co-contraction
+    E = np.empty((n, 2))
+    run = model.start(levels[cur][0])
+    impulse, worst, switches = 0.0, 0.0, 0
+    for s, k0 in enumerate(starts):
+        k1 = min(n, k0 + seg)
+        cost = np.abs(impulse + own[:, s]) + FF_CC_SWITCH_NMS * (np.arange(FF_CC_LEVELS) != cur)
+        nxt = int(np.argmin(cost)) if s else cur
+        E[k0:k1] = levels[nxt][k0:k1]
+        if nxt != cur:
+            x = min(xf, k1 - k0)
+            wgt = ((np.arange(x) + 0.5) / x)[:, None]
+            E[k0:k0 + x] = (1.0 - wgt) * levels[cur][k0:k0 + x] + wgt * levels[nxt][k0:k0 + x]
+            switches += 1
+        cur = nxt
+        acc = impulse + np.cumsum(torque_error(model.forces(E[k0:k1], run, k0), k0)) * dt
+        worst = max(worst, float(np.abs(acc).max()))
+        impulse = float(acc[-1])
+    return E, {"iterations": info["iterations"], "cocontraction_levels": FF_CC_LEVELS,
+               "cocontraction_switches": switches, "torque_impulse_error_max_nms": worst}
 
 
 _PLAN_MEMO: dict = {}
@@ -336,14 +458,39 @@ def _dynamic_plan(params, plant, theta, w, tau, cc):
     return E.copy(), dict(info)
 
 
+# the feed-forward is learned at this step whatever the plant's (and resampled to it),
+# so that a run at another time step gets the same plan: the co-contraction schedule's
+# choices are discrete, and the internal model's rounding at another step would move
+# them (and the arm's mean speed, within the schedule's ~3 % tracking band)
+FF_LEARN_DT_S = 1e-3
+
+
 def _learn_plan(params, plant, theta, w, tau, cc):
     """controller.feedforward = "dynamic": each muscle's force (its co-contraction
     plus its share of the plan's torque) turned into excitations by the internal
-    model (feedforward_excitation).  Returns ((2, nsteps) excitations, info)."""
-    r_f, r_e = plant.moment_arms_m
-    ccs = np.broadcast_to(cc, tau.shape)
-    f_need = np.stack([ccs + np.maximum(tau, 0.0) / r_f, ccs + np.maximum(-tau, 0.0) / r_e], axis=1)
-    E, info = feedforward_excitation(params, plant, theta, w, f_need)
+    model, at FF_LEARN_DT_S: along the co-contraction schedule
+    (cocontraction_schedule) where controller.cocontraction_span_pct > 0, else at the
+    fixed co-contraction (feedforward_excitation).  Returns ((2, nsteps)
+    excitations at plant.dt, info)."""
+    dt = plant.dt
+    if not math.isclose(dt, FF_LEARN_DT_S, rel_tol=1e-12):
+        t = np.arange(theta.size) * dt
+        t1 = np.arange(int(math.floor(t[-1] / FF_LEARN_DT_S + 1e-9)) + 1) * FF_LEARN_DT_S
+        at = lambda x: np.interp(t1, t, np.broadcast_to(x, t.shape))  # noqa: E731
+        E1, info = _learn_plan_at(params, plant, at(theta), at(w), at(tau), at(cc), FF_LEARN_DT_S)
+        return np.ascontiguousarray(np.stack([np.interp(t, t1, E1[m]) for m in range(2)])), info
+    return _learn_plan_at(params, plant, theta, w, tau, cc, dt)
+
+
+def _learn_plan_at(params, plant, theta, w, tau, cc, dt):
+    span = params.controller.cocontraction_span_pct
+    if span > 0 and np.any(np.asarray(cc) > 0):
+        E, info = cocontraction_schedule(params, plant, theta, w, tau, cc, span, dt=dt)
+    else:
+        r_f, r_e = plant.moment_arms_m
+        ccs = np.broadcast_to(cc, tau.shape)
+        f_need = np.stack([ccs + np.maximum(tau, 0.0) / r_f, ccs + np.maximum(-tau, 0.0) / r_e], axis=1)
+        E, info = feedforward_excitation(params, plant, theta, w, f_need, dt=dt)
     return np.ascontiguousarray(E.T), info
 
 

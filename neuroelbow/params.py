@@ -203,6 +203,11 @@ class ControllerParams(_Validated):
     cocontraction_pct_mvc: float = field(default=2.0, metadata=_meta(
         "%MVC", "DECISION: force of each muscle above what the plan's torque needs; low, balanced "
         "activity of slow unloaded movement", 0, 100, hi_open=True))
+    cocontraction_span_pct: float = field(default=10.0, metadata=_meta(
+        "%", "DECISION: the dynamic feed-forward varies the co-contraction within +- this % of its level, "
+        "every 0.5 s choosing the level whose torque error cancels the internal model's accumulated "
+        "torque error, so that the recruitment steps (a unit enters at its minimum rate) do not leave "
+        "the slow movements short (docs/model.md §6.3.2); 0 = a fixed co-contraction", 0, 50))
     feedback: bool = field(default=True, metadata=dict(
         unit="", source="DECISION: delayed PD feedback on angle and speed error, on by default"))
     kp_nm_per_rad: float = field(default=6.0, metadata=_meta(

@@ -230,7 +230,8 @@ def flexion_two_steps():
     """ne.flexion at 20 deg/s over 70 deg, N_FLEX trials, seed 0, with the MuJoCo and
     muscle step at 1 ms (the default) and at 0.5 ms (Plant.load's timestep_s, which
     the muscles follow; the controller's plan and its 60 ms feedback delay are built
-    from plant.dt, so the delay is 120 steps there)."""
+    from plant.dt, so the delay is 120 steps there; the dynamic feed-forward is learned
+    at 1 ms and resampled)."""
     out = {}
     for dt in (1e-3, 5e-4):
         m = ne.Model()
@@ -263,8 +264,11 @@ def test_flexion_20deg_s_time_step_within_sampling_error(flexion_two_steps):
     narrow.  (The often-quoted SE of a CV, CV / sqrt(2n), is for a CV estimated from n
     samples; here each trial's CV uses 3000 correlated samples, and the spread between
     trials is what is measured.)  8 trials rather than 4 narrow the interval by
-    sqrt(2) at little cost.  Measured (8 trials): CV 34.4 vs 35.0 % (2 SE = 1.6),
-    mean speed 19.40 vs 19.51 deg/s (2 SE = 0.22).  This guards the closed loop
+    sqrt(2) at little cost.  Measured (8 trials): CV 28.4 vs 28.3 % (2 SE = 3.6),
+    mean speed 20.26 vs 20.26 deg/s (2 SE = 0.34; the feed-forward is learned at 1 ms
+    whatever the step, movement.FF_LEARN_DT_S, so both runs share their plan).  Before
+    the plan was shared, the co-contraction schedule learned at 0.5 ms chose other
+    levels and moved the mean speed by 0.47 deg/s, which this test caught.  This guards the closed loop
     against a gross time-step effect only: explicit Euler's 38.8 vs 36.1 % (its 1 ms
     chatter on the resting extensor units adds speed noise, and spread: 2 SE = 3.3)
     passes it too.  The sharp checks are the imposed-lengthening convergence above,

@@ -7,7 +7,9 @@ plan's forces along the planned kinematics.  The criteria are the ones the model
 held to: the mean speed over the 3 s window within 5 % of the target and the final
 angle within 2 deg.  The plan, 50 -> 120 deg, leaves 20 deg/s its 3 s window; at 30
 deg the flexor works on the descending limb of its force-length relation and a loaded
-arm with feedback off is statically unstable there (docs/model.md §5.1).
+arm with feedback off is statically unstable there (docs/model.md §5.1).  2 deg/s is
+the hard case: there the recruitment steps decide, and only the co-contraction
+schedule (docs/model.md §6.3.2) meets the criterion.
 """
 
 import dataclasses
@@ -24,7 +26,7 @@ def _open_loop(params, feedforward="dynamic"):
                                                               feedforward=feedforward))
 
 
-@pytest.mark.parametrize("speed", [5.0, 20.0])
+@pytest.mark.parametrize("speed", [2.0, 20.0])
 @pytest.mark.parametrize("field", [mv.Field("load", 4.0), mv.Field("viscous", 4.0)], ids=["load", "viscous"])
 def test_feedforward_alone_tracks_the_plan(params, plant, speed, field):
     plan = mv.FlexionPlan(start_deg=50, amplitude_deg=70, speed_deg_s=speed)
@@ -33,6 +35,20 @@ def test_feedforward_alone_tracks_the_plan(params, plant, speed, field):
     assert t["mean_speed_deg_s"] == pytest.approx(speed, rel=0.05), t
     assert abs(t["final_angle_error_deg"]) < 2.0, t
     assert r["feedforward"]["model"] == "dynamic"
+    assert r["feedforward"]["cocontraction_switches"] > 0, r["feedforward"]
+
+
+def test_fixed_cocontraction_leaves_the_slowest_plan_behind(params, plant):
+    """Without the schedule (controller.cocontraction_span_pct = 0, a fixed
+    co-contraction) the 2 deg/s plan against no resistance misses the criterion: the
+    learned forces sit on the recruitment steps, the internal model's torque errs by
+    ~0.02 N m over the window, and the arm falls behind (measured -12.2 %).  The same
+    plan with the schedule tracks within 1.5 % (the README's table)."""
+    fixed = dataclasses.replace(params, controller=dataclasses.replace(params.controller, cocontraction_span_pct=0.0))
+    plan = mv.FlexionPlan(start_deg=50, amplitude_deg=70, speed_deg_s=2.0)
+    r, per, _ = mv.run_flexion(_open_loop(fixed), plant, plan, mv.Field("load", 0.0), trials=1, seed=0)
+    assert per[0]["mean_speed_deg_s"] < 0.95 * 2.0, per[0]
+    assert "cocontraction_switches" not in r["feedforward"]
 
 
 def test_static_feedforward_alone_does_not_track(params, plant):

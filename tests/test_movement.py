@@ -147,15 +147,17 @@ def test_impedance_probe_sees_a_viscous_field(model):
     torque pulse against its twin) must see.  Within 5 %: the fit recovers known
     spring-dampers within 0.5 % (tests/test_impedance.py), and the muscles' own
     response at the two conditions differs a little (their forces differ).  Both
-    conditions have some field: at B = 0 and 2 N m s/rad the lightly damped joint's
-    response to the pulse shifts a unit's recruitment between the twins (a force
-    step of ~1.5 N), the second-order fit is poor (r2 0.81 and 0.60) and says so;
-    at 0.5 and 4.5 r2 is 0.995 and 0.999."""
+    conditions are ones where the fit holds: at some levels the lightly damped
+    joint's response to the pulse shifts a unit's recruitment between the twins (a
+    force step of ~1.5 N), the second-order fit is poor and says so (measured r2
+    -0.12, -1.5 and -2.6 at B = 0.5, 1.5 and 2 N m s/rad); at 0 and 4 r2 is 0.998 and
+    0.999 (damping 0.98 and 4.97 N m s/rad).  Which levels shift a unit depends on
+    the plan's excitations (the co-contraction schedule, docs/model.md §6.3.2)."""
     import neuroelbow as ne
 
     kw = dict(speed_deg_s=10, amplitude_deg=40, trials=1, impedance=True)
-    base = ne.flexion(model, field=ne.Field("viscous", 0.5), **kw).results["impedance"]
-    damped = ne.flexion(model, field=ne.Field("viscous", 4.5), **kw).results["impedance"]
+    base = ne.flexion(model, field=ne.Field("viscous", 0.0), **kw).results["impedance"]
+    damped = ne.flexion(model, field=ne.Field("viscous", 4.0), **kw).results["impedance"]
     assert base["r2"] > 0.95 and damped["r2"] > 0.95
     assert damped["damping_nms_per_rad"] - base["damping_nms_per_rad"] == pytest.approx(4.0, rel=0.05)
 
@@ -192,14 +194,18 @@ def test_mechanisms_are_off_by_default_and_do_what_they_say(model):
 
 
 def test_impedance_probe_reports_a_run_that_left_the_range(model):
-    """Mechanism (b) at 20 deg/s against 4 N m: the gains rise ~3.6x with the 60 ms
+    """Mechanism (b) at 20 deg/s against 4.4 N m: the gains rise ~3.8x with the 60 ms
     delay and the noise-free loop overshoots; the probe's pulse then pushes the arm
     past the joint's range.  The condition's own trials still give their measures,
-    and the impedance says it was not measured and why, instead of ending the run."""
+    and the impedance says it was not measured and why, instead of ending the run.
+    The loop is at the edge of its stability there, and which loads tip it over
+    depends on the plan's excitations: measured with the co-contraction schedule, the
+    probe fits at 4.0 and 4.1 N m (r2 0.88, 0.85), leaves the range at 4.2 and 4.4,
+    and trial 0 itself fails at 4.3 and from 4.5."""
     import neuroelbow as ne
 
     b = model.replace(controller={"feedback_gain_scaling": 1.0})
-    r = ne.flexion(b, speed_deg_s=20, start_deg=50, amplitude_deg=70, trials=1, field=ne.Field("load", 4.0),
+    r = ne.flexion(b, speed_deg_s=20, start_deg=50, amplitude_deg=70, trials=1, field=ne.Field("load", 4.4),
                    impedance=True).results
     z = r["impedance"]
     assert z["stiffness_nm_per_rad"] is None and "leaving its range" in z["error"], z
