@@ -7,7 +7,8 @@ the final angle against the plan's end.  Writes tracking.json and tracking.md to
 
     python examples/feedforward_tracking.py --out tracking             # ~3 min on 2 cores
     python examples/feedforward_tracking.py --quick --out t             # a smoke test
-    python examples/feedforward_tracking.py --speeds 2 --n-units 240 --out t240   # finer recruitment steps
+    python examples/feedforward_tracking.py --speeds 2 --span 0 --out fixed       # a fixed co-contraction
+    python examples/feedforward_tracking.py --speeds 2 --span 0 --n-units 240 --out t240   # finer recruitment steps
 """
 
 import argparse
@@ -24,12 +25,17 @@ def main():
     ap.add_argument("--feedforward", choices=("dynamic", "static"), default="dynamic")
     ap.add_argument("--speeds", default="2,5,10,20", help="target speeds in deg/s (default 2,5,10,20)")
     ap.add_argument("--n-units", type=int, default=60, help="motor units per muscle (pool.n_units, default 60)")
+    ap.add_argument("--span", type=float, default=None,
+                    help="the feed-forward's co-contraction span in %% (controller.cocontraction_span_pct, "
+                         "default 10; 0 = a fixed co-contraction)")
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
     speeds = tuple(float(x) for x in a.speeds.split(","))
     speeds, levels = ((10.0,), (0.0, 4.0)) if a.quick else (speeds, (0.0, 1.0, 2.0, 4.0, 8.0))
-    model = ne.Model().replace(pool={"isi_cv": 0.0, "n_units": a.n_units},
-                               controller={"feedback": False, "feedforward": a.feedforward})
+    controller = {"feedback": False, "feedforward": a.feedforward}
+    if a.span is not None:
+        controller["cocontraction_span_pct"] = a.span
+    model = ne.Model().replace(pool={"isi_cv": 0.0, "n_units": a.n_units}, controller=controller)
     rows, md = [], ["| field | speed (deg/s) | mean-speed error (%) at " + ", ".join(f"{x:g}" for x in levels)
                     + " | final angle error (deg) |", "|---|---|---|---|"]
     for field in ("load", "coulomb", "viscous"):

@@ -7,7 +7,7 @@ joint-impedance probe; then the two mechanisms that could make resistance lower 
 variability, one at a time, against the load.  Writes the JSON of every sweep and
 `tables.md` (the README's tables) to --out.
 
-    python examples/slow_flexion_question.py --out question        # 20 trials: ~15 min on 2 cores
+    python examples/slow_flexion_question.py --out question        # 20 trials: 8-15 min on 2 cores
     python examples/slow_flexion_question.py --quick --out q        # a smoke test
 """
 
