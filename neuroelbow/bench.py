@@ -7,7 +7,8 @@
     alone ((b') the muscle kernel with the common input on, and with the common-drive
     set, side by side with it off); (c) = (a)/(b); (d) the straightforward implementation (Python loop per
     trial and step, NumPy over units, mj_step per step) timed on a subset and scaled;
-(e) the real-time factor of one closed-loop 20 s slow flexion; (f) cold (empty
+(e) the real-time factor of one closed-loop 20 s slow flexion, and the time its
+    dynamic feed-forward takes to learn (once per plan); (f) cold (empty
     numba cache) and warm start of `neuroelbow isometric` in fresh processes;
 (h) studies (neuroelbow.study): throughput of a flexion study in this process and
     on a Dask LocalCluster of 2 worker processes, against the isometric fused loop
@@ -27,6 +28,7 @@ import timeit
 import numpy as np
 
 from . import engine
+from . import movement
 from . import kernels as K
 from .isometric import IsometricProtocol, run_isometric
 from .movement import build_inputs, realtime_flexion_inputs
@@ -269,6 +271,14 @@ def run_bench(log=print, repeat: int = 5, cold: bool = True, studies: bool = Tru
     out["e_flexion_sim_s"] = sim
     out["e_realtime_factor"] = sim / wall
     log(f"(e) one 20 s slow flexion: {wall:.3f} s wall -> {sim / wall:.0f}x real time")
+    # and what its inputs cost to make, once per plan: the dynamic feed-forward's
+    # learning (nine co-contraction levels, movement.cocontraction_schedule), memoised
+    # afterwards, so the trials, attribution variants and impedance twins reuse it
+    movement._PLAN_MEMO.clear()
+    t0 = time.perf_counter()
+    build_inputs(params, plant, plan, field)
+    out["e_feedforward_learn_s"] = time.perf_counter() - t0
+    log(f"(e) its inputs, the feed-forward learned once per plan: {out['e_feedforward_learn_s']:.2f} s")
 
     g = time_logging(repeat=repeat)
     out.update({f"g_{k}": v for k, v in g.items()})
