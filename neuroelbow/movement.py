@@ -437,6 +437,7 @@ def cocontraction_schedule(params, plant, theta, w, tau, cc, span_pct, dt=None):
 
 
 _PLAN_MEMO: dict = {}
+PLAN_MEMO_BYTES = 64 * 2 ** 20
 
 
 def _dynamic_plan(params, plant, theta, w, tau, cc):
@@ -451,9 +452,11 @@ def _dynamic_plan(params, plant, theta, w, tau, cc):
         h.update(np.ascontiguousarray(a, float).tobytes())
     key = (ident, plant.dt, plant.moment_arms_m, h.hexdigest())
     if key not in _PLAN_MEMO:
-        if len(_PLAN_MEMO) >= 8:
-            _PLAN_MEMO.pop(next(iter(_PLAN_MEMO)))
         _PLAN_MEMO[key] = _learn_plan(params, plant, theta, w, tau, cc)
+        # oldest out first, beyond PLAN_MEMO_BYTES (a study's chunks mix conditions,
+        # so its plans must outlive a chunk; one 37.5 s plan is 0.6 MB)
+        while len(_PLAN_MEMO) > 1 and sum(v[0].nbytes for v in _PLAN_MEMO.values()) > PLAN_MEMO_BYTES:
+            _PLAN_MEMO.pop(next(iter(_PLAN_MEMO)))
     E, info = _PLAN_MEMO[key]
     return E.copy(), dict(info)
 
@@ -494,19 +497,37 @@ def _learn_plan_at(params, plant, theta, w, tau, cc, dt):
     return np.ascontiguousarray(E.T), info
 
 
+def _plan_forces(params, plant, plan: FlexionPlan, field: Field):
+    """The plan sampled at plant.dt and what it asks of the muscles: (theta, w, tau,
+    f_cc, load, cc), the planned torque (N m), the co-contraction force (N), the
+    agonist's force above it (N) and each muscle's co-contraction along the plan."""
+    ctl = params.controller
+    theta, w, a = plan.sample(plant.dt)
+    _, _, fmax_static = inverse_table(params, plant)
+    tau = plant.inertia_kg_m2 * a + plant.damping_nms * w - field.torque(w) - plant.gravity_torque_nm(theta)
+    f_cc = ctl.cocontraction_pct_mvc / 100.0 * fmax_static
+    r_f, r_e = plant.moment_arms_m
+    load = np.maximum(tau, 0.0) / r_f + np.maximum(-tau, 0.0) / r_e  # the agonist's force above co-contraction
+    cc = f_cc + ctl.cocontraction_load_gain * load
+    return theta, w, tau, f_cc, load, cc
+
+
+def check_inputs(params, plant, plan: FlexionPlan, field: Field) -> None:
+    """What build_inputs refuses, without learning the feed-forward: a plan whose
+    torque either muscle cannot deliver at full excitation (ParameterError)."""
+    theta, _, tau, _, _, cc = _plan_forces(params, plant, plan, field)
+    _check_feasible(params, plant, theta, tau, cc, field)
+
+
 def build_inputs(params, plant, plan: FlexionPlan, field: Field, *, ext_torque=None):
     """The controller's inputs for plan against field, with params.controller (the
     one source of the controller's constants).  Refuses a plan the muscles cannot
     carry out: a torque beyond what either muscle delivers at full excitation."""
     ctl = params.controller
-    theta, w, a = plan.sample(plant.dt)
+    theta, w, tau, f_cc, load, cc = _plan_forces(params, plant, plan, field)
     table, grid, fmax_static = inverse_table(params, plant)
-    tau = plant.inertia_kg_m2 * a + plant.damping_nms * w - field.torque(w) - plant.gravity_torque_nm(theta)
-    f_cc = ctl.cocontraction_pct_mvc / 100.0 * fmax_static
-    # the mechanisms, off by default (empty rows: the kernel uses f_cc and gain 1)
     r_f, r_e = plant.moment_arms_m
-    load = np.maximum(tau, 0.0) / r_f + np.maximum(-tau, 0.0) / r_e  # the agonist's force above co-contraction
-    cc = f_cc + ctl.cocontraction_load_gain * load
+    # the mechanisms, off by default (empty rows: the kernel uses f_cc and gain 1)
     plan_cc = cc if ctl.cocontraction_load_gain > 0 else np.zeros(0)
     plan_gain = np.zeros(0)
     if ctl.feedback_gain_scaling > 0 and f_cc > 0:

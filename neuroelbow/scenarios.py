@@ -33,7 +33,8 @@ from . import __version__
 from . import engine
 from .io import Terminated, write_json_atomic
 from .isometric import IsometricProtocol, resting_force_pct, run_isometric
-from .movement import DEFAULT_FIELD, DEFAULT_WINDOW_S, FIELDS, Field, FlexionPlan, build_inputs, inverse_table, run_flexion
+from .movement import (DEFAULT_FIELD, DEFAULT_WINDOW_S, FIELDS, Field, FlexionPlan, build_inputs, check_inputs,
+                       inverse_table, run_flexion)
 from .params import ModelParams, ParameterError, bad_value
 from .plant import Plant
 
@@ -565,7 +566,7 @@ def _check_condition(model: Model, plan: FlexionPlan, fld: Field, trials: int, w
     fld.validate()
     engine.check_memory(trials, plan.nsteps(model.plant.dt), model.params.pool.n_units, plan=True,
                         knob="lower trials, or the duration (amplitude / speed: a faster or shorter flexion)")
-    build_inputs(model.params, model.plant, plan, fld)
+    check_inputs(model.params, model.plant, plan, fld)
 
 
 def _warn_untracked(per, plan, fld, log) -> None:

@@ -272,9 +272,9 @@ def _check_condition(study, c) -> dict:
         plan, fld = _flex_parts(study, out)
         plan.validate(model.plant, s["window_s"])
         fld.validate()
-        from .movement import build_inputs
+        from .movement import check_inputs
 
-        build_inputs(model.params, model.plant, plan, fld)  # refuses what the muscles cannot carry
+        check_inputs(model.params, model.plant, plan, fld)  # refuses what the muscles cannot carry
         return out
     i = S.validate_isometric_inputs({"excitation": c["excitation"], "target_mvc_pct": c["target_mvc_pct"],
                                      "trials": study["trials"], "duration_s": s["duration_s"],
