@@ -258,6 +258,23 @@ def _noise_free(params: ModelParams) -> ModelParams:
     return dataclasses.replace(params, pool=dataclasses.replace(params.pool, isi_cv=0.0, common_input_sd=0.0))
 
 
+def _lmtc(params, plant, theta):
+    """(..., 2): the flexor's and extensor's musculotendon lengths (m) at joint angles
+    theta (rad): the flexor shortens with flexion, the extensor lengthens."""
+    r_f, r_e = plant.moment_arms_m
+    d = np.asarray(theta, float) - math.radians(params.plant.theta_ref_deg)
+    lref = params.muscle.l_mtc_ref_m
+    return np.stack([lref - r_f * d, lref + r_e * d], axis=-1)
+
+
+def _muscle_forces(plant, tau, cc):
+    """(..., 2): the flexor's and extensor's forces (N) for the joint torque tau (N m)
+    above the co-contraction cc (N, scalar or like tau): the agonist carries it."""
+    r_f, r_e = plant.moment_arms_m
+    cc = np.broadcast_to(cc, np.shape(tau))
+    return np.stack([cc + np.maximum(tau, 0.0) / r_f, cc + np.maximum(-tau, 0.0) / r_e], axis=-1)
+
+
 class _InternalModel:
     """The controller's internal model along a plan: the noise-free muscles (no ISI
     noise, no common input), every unit stimulated at its noise-free mean rate (rate
@@ -267,9 +284,7 @@ class _InternalModel:
         self.params = _noise_free(params)
         self.dt = dt
         r_f, r_e = plant.moment_arms_m
-        th_ref = math.radians(self.params.plant.theta_ref_deg)
-        lref = self.params.muscle.l_mtc_ref_m
-        self.lm = np.stack([lref - r_f * (theta - th_ref), lref + r_e * (theta - th_ref)], axis=1)
+        self.lm = _lmtc(self.params, plant, theta)
         self.vm = np.stack([-r_f * w, r_e * w], axis=1)
 
     def start(self, e0):
@@ -405,7 +420,7 @@ def cocontraction_schedule(params, plant, theta, w, tau, cc, span_pct, dt=None):
 
     levels, errors = [], []
     for fac in factors:
-        f_need = np.stack([fac * ccs + np.maximum(tau, 0.0) / r_f, fac * ccs + np.maximum(-tau, 0.0) / r_e], axis=1)
+        f_need = _muscle_forces(plant, tau, fac * ccs)
         E_j, F_j, info = _learn_excitation(params, plant, theta, w, f_need, dt=dt)
         levels.append(E_j)
         errors.append(torque_error(F_j))
@@ -490,10 +505,7 @@ def _learn_plan_at(params, plant, theta, w, tau, cc, dt):
     if span > 0 and np.any(np.asarray(cc) > 0):
         E, info = cocontraction_schedule(params, plant, theta, w, tau, cc, span, dt=dt)
     else:
-        r_f, r_e = plant.moment_arms_m
-        ccs = np.broadcast_to(cc, tau.shape)
-        f_need = np.stack([ccs + np.maximum(tau, 0.0) / r_f, ccs + np.maximum(-tau, 0.0) / r_e], axis=1)
-        E, info = feedforward_excitation(params, plant, theta, w, f_need, dt=dt)
+        E, info = feedforward_excitation(params, plant, theta, w, _muscle_forces(plant, tau, cc), dt=dt)
     return np.ascontiguousarray(E.T), info
 
 
@@ -506,8 +518,7 @@ def _plan_forces(params, plant, plan: FlexionPlan, field: Field):
     _, _, fmax_static = inverse_table(params, plant)
     tau = plant.inertia_kg_m2 * a + plant.damping_nms * w - field.torque(w) - plant.gravity_torque_nm(theta)
     f_cc = ctl.cocontraction_pct_mvc / 100.0 * fmax_static
-    r_f, r_e = plant.moment_arms_m
-    load = np.maximum(tau, 0.0) / r_f + np.maximum(-tau, 0.0) / r_e  # the agonist's force above co-contraction
+    load = _muscle_forces(plant, tau, 0.0).sum(axis=-1)  # the agonist's force above co-contraction
     cc = f_cc + ctl.cocontraction_load_gain * load
     return theta, w, tau, f_cc, load, cc
 
@@ -526,7 +537,6 @@ def build_inputs(params, plant, plan: FlexionPlan, field: Field, *, ext_torque=N
     ctl = params.controller
     theta, w, tau, f_cc, load, cc = _plan_forces(params, plant, plan, field)
     table, grid, fmax_static = inverse_table(params, plant)
-    r_f, r_e = plant.moment_arms_m
     # the mechanisms, off by default (empty rows: the kernel uses f_cc and gain 1)
     plan_cc = cc if ctl.cocontraction_load_gain > 0 else np.zeros(0)
     plan_gain = np.zeros(0)
@@ -544,13 +554,8 @@ def build_inputs(params, plant, plan: FlexionPlan, field: Field, *, ext_torque=N
         inv_table=table, inv_l0=grid[0], inv_dl=grid[1], inv_df=grid[2],
         field_kind=FIELDS[field.kind], field_level=field.level, field_omega0=math.radians(field.omega0_deg_s),
         plan_e=plan_e)
-    th_ref = math.radians(params.plant.theta_ref_deg)
-    lref = params.muscle.l_mtc_ref_m
-    t0 = tau[0]
-    ff = cc[0] + max(t0, 0) / r_f
-    fe = cc[0] + max(-t0, 0) / r_e
-    e_init = np.array([K.interp_excitation(ff, lref - r_f * (theta[0] - th_ref), table, *grid),
-                       K.interp_excitation(fe, lref + r_e * (theta[0] - th_ref), table, *grid)])
+    f0, l0 = _muscle_forces(plant, tau[0], cc[0]), _lmtc(params, plant, theta[0])
+    e_init = np.array([K.interp_excitation(f0[m], l0[m], table, *grid) for m in range(2)])
     if plan_e.shape[1]:
         e_init = plan_e[:, 0].copy()
     mv = engine.MovementInputs(control=K.conform(control), theta0_rad=float(theta[0]), e_init=e_init,
@@ -562,14 +567,12 @@ def _check_feasible(params, plant, theta, tau, cc, field):
     """Each muscle must deliver its share of the plan's torque (above co-contraction)
     at every angle with E <= 100: else the arm cannot follow the plan at all."""
     r_f, r_e = plant.moment_arms_m
-    th_ref = math.radians(params.plant.theta_ref_deg)
-    lref = params.muscle.l_mtc_ref_m
     idx = np.unique(np.linspace(0, theta.size - 1, 201).astype(int))
     th, tq, cck = theta[idx], tau[idx], np.broadcast_to(cc, theta.shape)[idx]
-    for name, r, sign, lm in (("flexor", r_f, 1.0, lref - r_f * (th - th_ref)),
-                              ("extensor", r_e, -1.0, lref + r_e * (th - th_ref))):
-        need = cck + np.maximum(sign * tq, 0.0) / r
-        fmax = K.static_force(100.0, lm, params)
+    needs, lms = _muscle_forces(plant, tq, cck), _lmtc(params, plant, th)
+    for m, (name, r, sign) in enumerate((("flexor", r_f, 1.0), ("extensor", r_e, -1.0))):
+        need = needs[:, m]
+        fmax = K.static_force(100.0, np.ascontiguousarray(lms[:, m]), params)
         over = np.flatnonzero(need > fmax)
         if over.size:
             k = int(over[np.argmax((need - fmax)[over])])
