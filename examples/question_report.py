@@ -1,6 +1,6 @@
 """The paper's question, from the study examples/question.toml: tables and figures.
 
-    neuroelbow study examples/question.toml --out question    # the study (~10 min on 2 cores)
+    neuroelbow study examples/question.toml --out question    # the study (~8 min on 2 cores)
     python examples/question_report.py question                # writes question/tables.md and the figures
     python examples/question_report.py --quick --out q          # a smoke test: the study at 20 deg/s, 2 trials
 

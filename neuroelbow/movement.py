@@ -899,74 +899,71 @@ def impedance(params, plant, plan, field, window_s) -> dict:
     {"stiffness_nm_per_rad", "damping_nms_per_rad", "r2", "pulse_nm", ...}; where a
     noise-free run stops (engine.SimulationError) the three are null and "error"
     says why."""
-    return _impedance_probe(params, plant, plan, field, window_s)[0]
+    return _Probe(params, plant, plan, field, window_s).fits[0]
 
 
-def _impedance_probe(params, plant, plan, field, window_s, signs=(1.0,)):
-    """impedance()'s probe, with one fit per pulse sign in signs (the twin is shared):
-    a list of impedance() dicts, one per sign."""
-    from . import impedance as Z
+class _Probe:
+    """The impedance probe's runs of one condition: the noise-free twin and one run per
+    pulse sign (the twin shared), each fitted (impedance.impedance_from_twins).
+    detail: record every unit's force and active state in the twin and in the first
+    sign's run (for _torque_sources).  fits: one impedance() dict per sign; where a run
+    stops (engine.SimulationError) its dict holds nulls and "error", and error is the
+    first such message (hits[s] None)."""
 
-    quiet = _noise_free(params)
-    mv, n, _ = build_inputs(quiet, plant, plan, field)
-    _, c1 = plan.constant_window()
-    t_on = c1 - window_s + 0.2
-    amp = min(IMPEDANCE_MAX_NM, IMPEDANCE_NM_PER_DEG_S * plan.speed_deg_s)
-    keys = engine.trial_keys(0, engine.STREAM_FLEX, [0], 2, params.pool.n_units)
-    out = []
-    twin = None
-    for sign in signs:
-        pulse = Z.pulse_torque(n, plant.dt, t_on, duration_s=IMPEDANCE_PULSE_S, amplitude_nm=sign * amp)
-        mvp = dataclasses.replace(mv, control=K.conform(mv.control._replace(plan_ext=pulse)))
-        try:
-            if twin is None:
-                twin = engine.run(quiet, plant, keys, n, movement=mv)
-            hit = engine.run(quiet, plant, keys, n, movement=mvp)
-        except engine.SimulationError as e:  # e.g. an unstable loop the pulse pushes out of the joint's range
-            out.append({"stiffness_nm_per_rad": None, "damping_nms_per_rad": None, "r2": None,
-                        "pulse_nm": float(sign * amp), "pulse_s": IMPEDANCE_PULSE_S, "peak_deviation_deg": None,
-                        "error": str(e)})
-            continue
-        win = Z.analysis_window(t_on, plant.dt, n)
-        fit = Z.impedance_from_twins(hit.channel("angle_rad")[0], twin.channel("angle_rad")[0], pulse, plant.dt,
-                                     plant.inertia_kg_m2, window=win, omega_rad_s=hit.channel("velocity_rad_s")[0],
-                                     omega_twin_rad_s=twin.channel("velocity_rad_s")[0])
-        out.append({"stiffness_nm_per_rad": float(fit["stiffness_nm_per_rad"]),
-                    "damping_nms_per_rad": float(fit["damping_nms_per_rad"]), "r2": float(fit["r2"]),
-                    "pulse_nm": float(sign * amp), "pulse_s": IMPEDANCE_PULSE_S,
-                    "peak_deviation_deg": float(fit["peak_deviation_deg"])})
-    return out
+    def __init__(self, params, plant, plan, field, window_s, signs=(1.0,), detail=False):
+        from . import impedance as Z
+
+        quiet = _noise_free(params)
+        mv, n, _ = build_inputs(quiet, plant, plan, field)
+        _, c1 = plan.constant_window()
+        self.t_on = t_on = c1 - window_s + 0.2
+        amp = min(IMPEDANCE_MAX_NM, IMPEDANCE_NM_PER_DEG_S * plan.speed_deg_s)
+        keys = engine.trial_keys(0, engine.STREAM_FLEX, [0], 2, params.pool.n_units)
+        self.win = Z.analysis_window(t_on, plant.dt, n)
+        self.twin, self.hits, self.fits, self.error = None, [], [], None
+        for s, sign in enumerate(signs):
+            pulse = Z.pulse_torque(n, plant.dt, t_on, duration_s=IMPEDANCE_PULSE_S, amplitude_nm=sign * amp)
+            mvp = dataclasses.replace(mv, control=K.conform(mv.control._replace(plan_ext=pulse)))
+            det = 0 if detail and s == 0 else -1
+            try:
+                if self.twin is None:
+                    self.twin = engine.run(quiet, plant, keys, n, movement=mv, detail_trial=0 if detail else -1)
+                hit = engine.run(quiet, plant, keys, n, movement=mvp, detail_trial=det)
+            except engine.SimulationError as e:  # e.g. an unstable loop the pulse pushes out of the joint's range
+                self.error = self.error or str(e)
+                self.hits.append(None)
+                self.fits.append({"stiffness_nm_per_rad": None, "damping_nms_per_rad": None, "r2": None,
+                                  "pulse_nm": float(sign * amp), "pulse_s": IMPEDANCE_PULSE_S,
+                                  "peak_deviation_deg": None, "error": str(e)})
+                continue
+            twin = self.twin
+            fit = Z.impedance_from_twins(hit.channel("angle_rad")[0], twin.channel("angle_rad")[0], pulse, plant.dt,
+                                         plant.inertia_kg_m2, window=self.win,
+                                         omega_rad_s=hit.channel("velocity_rad_s")[0],
+                                         omega_twin_rad_s=twin.channel("velocity_rad_s")[0])
+            self.hits.append(hit)
+            self.fits.append({"stiffness_nm_per_rad": float(fit["stiffness_nm_per_rad"]),
+                              "damping_nms_per_rad": float(fit["damping_nms_per_rad"]), "r2": float(fit["r2"]),
+                              "pulse_nm": float(sign * amp), "pulse_s": IMPEDANCE_PULSE_S,
+                              "peak_deviation_deg": float(fit["peak_deviation_deg"])})
 
 
 # the damping decomposition's parts (damping_decomposition), in the order they are reported
 DAMPING_PARTS = ("recruited_units", "unrecruited_units", "passive_joint", "field", "feedback")
 
 
-def _torque_sources(params, plant, plan, field, window_s, sign=1.0):
-    """The impedance probe's pair (noise-free run with the pulse, and its twin) with the
-    units' forces recorded, split into the joint's torque sources: (kinematic fit of
-    impedance.impedance_from_twins, {source: (B, K) from impedance.torque_share}).
+def _torque_sources(params, plant, probe: _Probe):
+    """A detailed probe's first pulse run and its twin (units' forces recorded), split
+    into the joint's torque sources: {source: (B, K) from impedance.torque_share}.
     Sources: the units at rest in the twin's analysis window ("unrecruited_units": no
     discharge and the active state at its floor throughout), the others
     ("recruited_units"), the joint's passive damper
     and spring ("passive_joint"), the resistive field ("field")."""
     from . import impedance as Z
 
-    quiet = _noise_free(params)
-    mv, n, _ = build_inputs(quiet, plant, plan, field)
-    _, c1 = plan.constant_window()
-    t_on = c1 - window_s + 0.2
-    amp = sign * min(IMPEDANCE_MAX_NM, IMPEDANCE_NM_PER_DEG_S * plan.speed_deg_s)
-    pulse = Z.pulse_torque(n, plant.dt, t_on, duration_s=IMPEDANCE_PULSE_S, amplitude_nm=amp)
-    mvp = dataclasses.replace(mv, control=K.conform(mv.control._replace(plan_ext=pulse)))
-    keys = engine.trial_keys(0, engine.STREAM_FLEX, [0], 2, params.pool.n_units)
-    twin = engine.run(quiet, plant, keys, n, movement=mv, detail_trial=0)
-    hit = engine.run(quiet, plant, keys, n, movement=mvp, detail_trial=0)
-    k0, k1 = win = Z.analysis_window(t_on, plant.dt, n)
+    twin, hit = probe.twin, probe.hits[0]
+    k0, k1 = win = probe.win
     th, om = (hit.channel(c)[0] - twin.channel(c)[0] for c in ("angle_rad", "velocity_rad_s"))
-    fit = Z.impedance_from_twins(hit.channel("angle_rad")[0], twin.channel("angle_rad")[0], pulse, plant.dt,
-                                 plant.inertia_kg_m2, window=win, omega_rad_s=hit.channel("velocity_rad_s")[0],
-                                 omega_twin_rad_s=twin.channel("velocity_rad_s")[0])
     r_f, r_e = plant.moment_arms_m
     arm = np.array([r_f, -r_e])[:, None]  # (M, 1): the flexor's force flexes, the extensor's extends
     # (M, U): resting = no discharge in the window and the active state at its floor
@@ -986,15 +983,14 @@ def _torque_sources(params, plant, plan, field, window_s, sign=1.0):
         "passive_joint": -plant.damping_nms * om - plant.stiffness_nm_per_rad * th,
         "field": hit.channel("resistive_torque_nm")[0] - twin.channel("resistive_torque_nm")[0],
     }
-    shares = {k: Z.torque_share(th, v, plant.dt, win) for k, v in sources.items()}
-    return fit, shares
+    return {k: Z.torque_share(th, v, plant.dt, win) for k, v in sources.items()}
 
 
 def damping_decomposition(params, plant, plan, field, window_s) -> dict:
     """Where the joint's damping comes from, in the noise-free twin of one condition
     (docs/model.md §9.3): {part: N m s/rad for part in DAMPING_PARTS, "total",
     "sum_of_parts", "linearity", "stiffness_nm_per_rad": {part: N m/rad, "total"},
-    "method"}.
+    "method"}.  (impedance_and_damping gives it with impedance() from the same runs.)
 
     The impedance probe (impedance(): a small torque pulse on the noise-free run,
     against its twin) is run with every unit's force recorded, and the torque each
@@ -1017,6 +1013,13 @@ def damping_decomposition(params, plant, plan, field, window_s) -> dict:
     off (their operating point is the plan's either way; the feedback changes only
     the deviation's excitation).  "linearity": |B(+pulse) - B(-pulse)| / 2 of the
     kinematic fit, the probe's error from the response's nonlinearity."""
+    return impedance_and_damping(params, plant, plan, field, window_s)[1]
+
+
+def impedance_and_damping(params, plant, plan, field, window_s) -> tuple[dict, dict]:
+    """(impedance(), damping_decomposition()) of one condition from one set of runs:
+    the twin, the +pulse and -pulse runs with feedback as params say (the +pulse
+    fit is impedance()), and a twin and +pulse run with feedback off (5 runs)."""
     out = {k: None for k in DAMPING_PARTS}
     out.update(total=None, sum_of_parts=None, linearity=None, stiffness_nm_per_rad=None, method=(
         "the noise-free impedance probe with every unit's force recorded; each torque source's deviation "
@@ -1025,14 +1028,21 @@ def damping_decomposition(params, plant, plan, field, window_s) -> dict:
         "units at rest (no discharge, active state at its floor: below 2 q0, or 0); passive_joint = the "
         "joint's damper; field = the resistive field. total = the kinematic fit. Assumes a linear response "
         "(shares add) and the recruited units' own damping unchanged by the feedback"))
-    ctl_off = dataclasses.replace(params, controller=dataclasses.replace(params.controller, feedback=False))
-    try:
-        fit, on = _torque_sources(params, plant, plan, field, window_s)
-        _, off = _torque_sources(ctl_off, plant, plan, field, window_s) if params.controller.feedback else (fit, on)
-        minus = _impedance_probe(params, plant, plan, field, window_s, signs=(-1.0,))[0]
-    except engine.SimulationError as e:
-        out["error"] = str(e)
-        return out
+    probe = _Probe(params, plant, plan, field, window_s, signs=(1.0, -1.0), detail=True)
+    fit, minus = probe.fits
+    if probe.twin is None or probe.hits[0] is None:
+        out["error"] = probe.error
+        return fit, out
+    on = _torque_sources(params, plant, probe)
+    if params.controller.feedback:
+        ctl_off = dataclasses.replace(params, controller=dataclasses.replace(params.controller, feedback=False))
+        probe_off = _Probe(ctl_off, plant, plan, field, window_s, detail=True)
+        if probe_off.error is not None:
+            out["error"] = probe_off.error
+            return fit, out
+        off = _torque_sources(ctl_off, plant, probe_off)
+    else:
+        off = on
     parts = {"recruited_units": off["recruited_units"], "unrecruited_units": on["unrecruited_units"],
              "passive_joint": on["passive_joint"], "field": on["field"],
              "feedback": tuple(a - b for a, b in zip(on["recruited_units"], off["recruited_units"]))}
@@ -1045,7 +1055,7 @@ def damping_decomposition(params, plant, plan, field, window_s) -> dict:
                                    "sum_of_parts": float(sum(parts[k][1] for k in DAMPING_PARTS))}
     if minus.get("damping_nms_per_rad") is not None:
         out["linearity"] = abs(fit["damping_nms_per_rad"] - minus["damping_nms_per_rad"]) / 2.0
-    return out
+    return fit, out
 
 
 def summarize(per_trial: list[dict]) -> dict:
@@ -1079,8 +1089,8 @@ def run_flexion(params: ModelParams, plant: Plant, plan: FlexionPlan, field: Fie
     if attribute:
         results["attribution"] = attribution(params, plant, mv, keys, nsteps, plan, window_s, res)
     if probe_impedance:
-        results["impedance"] = impedance(params, plant, plan, field, window_s)
-        results["damping_nms_per_rad"] = damping_decomposition(params, plant, plan, field, window_s)
+        results["impedance"], results["damping_nms_per_rad"] = impedance_and_damping(params, plant, plan, field,
+                                                                                     window_s)
     return results, per, res
 
 

@@ -824,11 +824,13 @@ class StudyResult:
 
 class _Bar:
     """tqdm over trials (on a terminal), with trial-steps/s and time left; a plain
-    line at most every 30 s elsewhere; a callable gets the fraction done."""
+    line at most every 30 s elsewhere; a callable gets the fraction done.  unit: what
+    is counted ("trial"; "condition" for the per-condition analyses, without a rate)."""
 
-    def __init__(self, progress, total_trials: int, done: int, desc: str):
+    def __init__(self, progress, total_trials: int, done: int, desc: str, unit: str = "trial"):
         import sys
 
+        self.unit = unit
         self.cb = progress if callable(progress) else None
         self.bar = None
         self.plain = progress is True and not sys.stderr.isatty()
@@ -838,7 +840,7 @@ class _Bar:
         if progress is True and sys.stderr.isatty():
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total_trials, initial=done, desc=desc, unit="trial", file=sys.stderr,
+            self.bar = tqdm(total=total_trials, initial=done, desc=desc, unit=unit, file=sys.stderr,
                             dynamic_ncols=True, leave=False)
 
     def add(self, trials: int, steps: int):
@@ -847,12 +849,14 @@ class _Bar:
         self.done += trials
         self.steps += steps
         rate = self.steps / max(time.perf_counter() - self.t0, 1e-9)
+        speed = f", {rate:.3g} trial-steps/s" if self.unit == "trial" else ""
         if self.bar is not None:
-            self.bar.set_postfix_str(f"{rate:.3g} trial-steps/s", refresh=False)
+            if speed:
+                self.bar.set_postfix_str(speed[2:], refresh=False)
             self.bar.update(trials)
         if self.plain and time.perf_counter() - self.last >= 30.0:
             el = time.perf_counter() - self.t0
-            print(f"{self.desc}: {self.done}/{self.total} trials, {rate:.3g} trial-steps/s, {el:.0f} s elapsed",
+            print(f"{self.desc}: {self.done}/{self.total} {self.unit}s{speed}, {el:.0f} s elapsed",
                   file=sys.stderr, flush=True)
             self.last = time.perf_counter()
         if self.cb is not None:
@@ -1154,7 +1158,7 @@ def _run_analyses(study, outp, resume, client, threads, progress, log) -> dict:
     todo = [ci for ci in range(n) if ci not in out]
     what = " and ".join(k for k in A.ANALYSES if study["settings"].get(k))
     n_asked = sum(A.asked(study, ci) for ci in range(n))
-    bar = _Bar(progress, n_asked, n_asked - len(todo), f"study {what} ({n_asked} conditions)")
+    bar = _Bar(progress, n_asked, n_asked - len(todo), f"study {what}", unit="condition")
 
     def done(ci, a):
         if outp is not None:

@@ -11,8 +11,9 @@ and trials: the same trials, bit for bit, as the chunks ran), with the analyses 
 Each condition's result is written to ``DIR/parts/analysis-CCCCC.json`` as it
 finishes (so ``--resume`` skips it), gathered in ``DIR/analysis.json`` and
 flattened into ``DIR/conditions.parquet`` (columns named as :func:`flatten` names
-them).  Cost: one more run of every trial, plus 4 (attribution) and 2 single-trial
-(impedance; 4 with the damping decomposition) runs per condition.
+them).  Cost: one more run of every trial, plus 4 (attribution) runs of every trial and
+5 single-trial runs (the impedance probe with its damping decomposition,
+movement.impedance_and_damping) per condition.
 """
 
 from __future__ import annotations

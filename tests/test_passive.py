@@ -175,6 +175,9 @@ def test_decomposition_is_in_the_flexion_result():
     res, _, _ = MV.run_flexion(p, plant, PLAN5, MV.Field("load", 0.0), trials=1, seed=0, probe_impedance=True)
     d = res["damping_nms_per_rad"]
     assert d["total"] == res["impedance"]["damping_nms_per_rad"]
+    # the flexion's probe shares its runs with the decomposition (movement.impedance_and_damping:
+    # the twin recorded in detail, a -pulse run beside it); the stand-alone probe gives the same fit
+    assert MV.impedance(p, plant, PLAN5, MV.Field("load", 0.0), 3.0) == res["impedance"]
     assert d["unrecruited_units"] == 0.0
     row = _flat({}, res)
     assert row["damping_nms_per_rad"] == d["total"]
