@@ -21,7 +21,7 @@ import numpy as np
 
 from . import engine
 from .kernels import static_force
-from .measures import CV_METHODS, mean_sd, segment_stats
+from .measures import CV_METHODS, defined, mean_sd, segment_stats
 from .params import ModelParams, ParameterError, bad_value
 from .plant import Plant
 
@@ -90,6 +90,11 @@ class IsometricProtocol:
         return int(round(self.discard_s / dt))
 
 
+def _ratio(a, b):
+    """a / b elementwise, NaN where b is 0 (no warning)."""
+    return np.divide(a, b, out=np.full(np.broadcast_shapes(np.shape(a), np.shape(b)), np.nan), where=b != 0)
+
+
 def _trial_measures(res: engine.RunResult, k0: int, protocol: "IsometricProtocol | None" = None):
     """Per trial: mean and SD of the flexor force over the kept window, and its CV by
     the protocol's cv_method ("window": 100 SD / mean over the window, the paper;
@@ -99,12 +104,14 @@ def _trial_measures(res: engine.RunResult, k0: int, protocol: "IsometricProtocol
     f = res.channel("flexor_force_n")[:, k0:]
     mean = f.mean(axis=1)
     sd = f.std(axis=1)
+    # a force that is exactly 0 (a muscle at rest without the q0 floor, the `passive`
+    # set's resting baseline) has no CV: NaN, without numpy's 0/0 warning
     if protocol is not None and protocol.cv_method == "segments":
         seg_sd, seg_mean = segment_stats(f, 1.0 / res.dt, protocol.segment_s)
-        cv = 100.0 * np.mean(seg_sd / seg_mean, axis=1)
+        cv = 100.0 * np.mean(_ratio(seg_sd, seg_mean), axis=1)
     else:
         seg_sd, seg_mean = sd[:, None], mean[:, None]
-        cv = 100.0 * sd / mean
+        cv = _ratio(100.0 * sd, mean)
     return {"mean": mean, "sd": sd, "cv_pct": cv, "seg_sd": seg_sd, "seg_mean": seg_mean,
             "torque": res.channel("joint_torque_nm")[:, k0:].mean(axis=1),
             "hold": res.channel("holding_torque_nm")[:, k0:].mean(axis=1),
@@ -163,9 +170,9 @@ def cv_zeroed(m: dict, baseline_n: np.ndarray, method: str) -> np.ndarray:
     trial, N: the same trial's mean force at E = 0), as a dynamometer zeroed at rest
     reads it: the SD is the total force's, the mean is lowered by the baseline."""
     b = np.asarray(baseline_n, float)
-    if method == "window":
-        return 100.0 * m["sd"] / (m["mean"] - b)
-    return 100.0 * np.mean(m["seg_sd"] / (m["seg_mean"] - b[:, None]), axis=1)
+    if method == "window":  # NaN where the level's force is the baseline's (no force above rest)
+        return _ratio(100.0 * m["sd"], m["mean"] - b)
+    return 100.0 * np.mean(_ratio(m["seg_sd"], m["seg_mean"] - b[:, None]), axis=1)
 
 
 def resting_force_pct(params: ModelParams, mvc_n: float) -> float:
@@ -359,8 +366,8 @@ def run_isometric(params: ModelParams, plant: Plant, *, excitations=None, target
             "target_mvc_pct": tgt,
             "mean_force_n": mean_sd(m["mean"]),
             "sd_force_n": mean_sd(m["sd"]),
-            "cv_force_pct": mean_sd(m["cv_pct"]),
-            "cv_force_zeroed_pct": mean_sd(m["cv_zeroed_pct"]),
+            "cv_force_pct": mean_sd(defined(m["cv_pct"])),  # null where the force is 0
+            "cv_force_zeroed_pct": mean_sd(defined(m["cv_zeroed_pct"])),
             "mean_force_mvc_pct": float(100.0 * m["mean"].mean() / mvc),
             "joint_torque_nm": mean_sd(m["torque"]),
             "holding_torque_nm": mean_sd(m["hold"]),

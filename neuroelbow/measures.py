@@ -6,6 +6,8 @@ quantities are unit-free.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy import signal
 
@@ -26,6 +28,12 @@ def mean_sd(x) -> dict:
         return {"mean": None, "sd": None}
     a = np.asarray(vals, float)
     return {"mean": float(a.mean()), "sd": float(a.std(ddof=1)) if a.size > 1 else None}
+
+
+def defined(x) -> list:
+    """Per-trial values as a list, None where a value is undefined (NaN: a CV of a force
+    that is exactly 0), for mean_sd and the per-trial rows."""
+    return [float(v) if math.isfinite(v) else None for v in np.asarray(x, float).tolist()]
 
 
 CV_METHODS = ("window", "segments")

@@ -38,6 +38,7 @@ from . import __version__
 from . import engine
 from .io import Terminated, write_json_atomic
 from .isometric import IsometricProtocol, resting_force_pct, run_isometric
+from .measures import defined
 from .movement import (DAMPING_PARTS, DEFAULT_FIELD, DEFAULT_WINDOW_S, FIELDS, Field, FlexionPlan, build_inputs,
                        check_inputs, inverse_table, run_flexion)
 from .params import ModelParams, ParameterError, bad_value, compact
@@ -474,8 +475,8 @@ class IsometricResult(_Result):
             for j in range(len(m["mean"])):
                 rows.append({"level": i, "excitation": lv["excitation"], "target_mvc_pct": lv["target_mvc_pct"],
                              "trial": j, "mean_force_n": float(m["mean"][j]), "sd_force_n": float(m["sd"][j]),
-                             "cv_force_pct": float(m["cv_pct"][j]),
-                             "cv_force_zeroed_pct": float(m["cv_zeroed_pct"][j]),
+                             "cv_force_pct": defined(m["cv_pct"][j:j + 1])[0],
+                             "cv_force_zeroed_pct": defined(m["cv_zeroed_pct"][j:j + 1])[0],
                              "joint_torque_nm": float(m["torque"][j]),
                              "holding_torque_nm": float(m["hold"][j])})
         return rows

@@ -683,6 +683,7 @@ def _iso_chunk(study, trials, params, plant, js, ref):
     """One batch of isometric trials of several levels (engine.run's per-trial
     excitations), measured as isometric.run_isometric measures them."""
     from .isometric import IsometricProtocol, _trial_measures
+    from .measures import defined
 
     conds = study["conditions"]
     s = study["settings"]
@@ -698,7 +699,8 @@ def _iso_chunk(study, trials, params, plant, js, ref):
     m = _trial_measures(res, proto.first_kept(plant.dt))
     mvc = ref["mvc_force_n"]
     out = {"excitation_used": [float(x) for x in exc],
-           "mean_force_n": m["mean"].tolist(), "sd_force_n": m["sd"].tolist(), "cv_force_pct": m["cv_pct"].tolist(),
+           "mean_force_n": m["mean"].tolist(), "sd_force_n": m["sd"].tolist(),
+           "cv_force_pct": defined(m["cv_pct"]),
            "mean_force_mvc_pct": (100.0 * m["mean"] / mvc).tolist(), "joint_torque_nm": m["torque"].tolist(),
            "holding_torque_nm": m["hold"].tolist(), "joint_excursion_rad": m["angle_ptp"].tolist()}
     return res.hist, out, [n] * len(trials)

@@ -204,3 +204,24 @@ def test_passive_set_flexion_at_2_deg_s_finishes_and_tracks():
         assert t["cv_speed_pct"] is not None and math.isfinite(t["cv_speed_pct"]), t
         assert abs(t["final_angle_error_deg"]) <= 2.0, t
     assert abs(res["mean_speed_deg_s"]["mean"] - 2.0) <= 0.4, res["mean_speed_deg_s"]
+
+
+def test_a_level_without_force_has_no_cv_and_no_warning():
+    """Under the passive set a muscle below its first threshold holds exactly 0 N (no q0
+    floor), and so does the resting baseline: a CV (SD / mean) is undefined there.  The
+    level's CVs are null (JSON null, "n/a" in the table), the per-trial rows None, the
+    level above it unaffected, and numpy's 0/0 warning (an error under this suite's
+    filterwarnings) does not leak to the user."""
+    import json
+
+    import neuroelbow as ne
+
+    iso = ne.isometric(ne.Model("passive"), excitation=[0.5, 10.0], trials=2, duration_s=0.6, discard_s=0.2, seed=0)
+    zero, ten = iso.levels
+    assert zero["mean_force_n"]["mean"] == 0.0
+    assert zero["cv_force_pct"] == {"mean": None, "sd": None}
+    assert zero["cv_force_zeroed_pct"] == {"mean": None, "sd": None}
+    assert ten["cv_force_pct"]["mean"] > 0 and ten["cv_force_zeroed_pct"]["mean"] > 0
+    rows = iso.per_trial
+    assert [r["cv_force_pct"] for r in rows if r["level"] == 0] == [None, None]
+    json.dumps(iso.run, allow_nan=False)  # writable: no NaN left
