@@ -28,8 +28,8 @@ import timeit
 import numpy as np
 
 from . import engine
-from . import movement
 from . import kernels as K
+from .feedforward import forget_learned_plans
 from .isometric import IsometricProtocol, run_isometric
 from .movement import build_inputs, realtime_flexion_inputs
 from .params import ModelParams
@@ -274,7 +274,7 @@ def run_bench(log=print, repeat: int = 5, cold: bool = True, studies: bool = Tru
     # and what its inputs cost to make, once per plan: the dynamic feed-forward's
     # learning (nine co-contraction levels, movement.cocontraction_schedule), memoised
     # afterwards, so the trials, attribution variants and impedance twins reuse it
-    movement._PLAN_MEMO.clear()
+    forget_learned_plans()
     t0 = time.perf_counter()
     build_inputs(params, plant, plan, field)
     out["e_feedforward_learn_s"] = time.perf_counter() - t0

@@ -81,12 +81,12 @@ def test_a_study_learns_each_plan_once(monkeypatch):
     conditions (the memo is bounded by bytes, not by a count of 8): each distinct plan
     is learned once.  Before, the example study learned its 10 plans 40 times (47 s of
     its 35 s run on 2 cores, the checks included)."""
-    from neuroelbow import movement
+    from neuroelbow import feedforward
 
     learned = []
-    orig = movement._learn_plan
-    monkeypatch.setattr(movement, "_learn_plan", lambda *a: learned.append(1) or orig(*a))
-    monkeypatch.setattr(movement, "_PLAN_MEMO", {})
+    orig = feedforward._learn_plan
+    monkeypatch.setattr(feedforward, "_learn_plan", lambda *a: learned.append(1) or orig(*a))
+    monkeypatch.setattr(feedforward, "_PLAN_MEMO", {})
     S._flex_inputs.cache_clear()  # conditions an earlier test's study built in this process
     study = S.validate_study({**FLEX, "factors": {**FLEX["factors"], "resistance_nm": [0.5, 1.0, 1.5, 2.0, 2.5]}})
     S.run_study(study, chunk_trials=3)

@@ -294,14 +294,14 @@ def test_validation_checks_each_plan_once(monkeypatch):
     """60 resistances of one speed share one plan: the full-excitation forces along
     it (the costly part of the feasibility check) are computed once, not 60 times."""
     from neuroelbow import kernels as K
-    from neuroelbow import movement
+    from neuroelbow import flexion_inputs
 
     calls = []
     orig = K.static_force
     # the feasibility check's calls: full excitation along the plan's sampled lengths
     monkeypatch.setattr(K, "static_force", lambda e, lm, *a: (calls.append(e) if np.ndim(e) == 0 and e == 100.0
                                                                and np.ndim(lm) == 1 else None) or orig(e, lm, *a))
-    monkeypatch.setattr(movement, "_FULL_FORCE_MEMO", {})
+    monkeypatch.setattr(flexion_inputs, "_FULL_FORCE_MEMO", {})
     res = [round(0.01 * i, 2) for i in range(60)]
     st = S.validate_study({"scenario": "flex", "trials": 2, "seed": 0, "factors": {"resistance_nm": res}})
     assert len(st["conditions"]) == 60

@@ -1,0 +1,380 @@
+"""The controller's feed-forward (docs/model.md §6): the inverse static
+force-excitation table, the internal model (the noise-free muscles along the plan),
+the iterative learning of a plan's excitations and the co-contraction schedule, and
+the memo of learned plans."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from . import engine
+from . import kernels as K
+from .params import ModelParams
+from .plant import Plant
+
+
+def inverse_table(params: ModelParams, plant: Plant):
+    """E(l_mtc, F): inverse of the static force-excitation relation over the lengths the
+    joint range allows.  Returns (table (nl, nf), grid (l0, dl, df), MVC force at
+    l_mtc_ref).  Where a force exceeds what a length allows, E saturates at 100."""
+    lo, hi = plant.range_rad
+    return _inverse_table(params, max(plant.moment_arms_m), lo, hi)
+
+
+@functools.lru_cache(maxsize=8)
+def _inverse_table(params: ModelParams, r: float, lo: float, hi: float, nl: int = 25, nf: int = 1001):
+    th_ref = math.radians(params.plant.theta_ref_deg)
+    lref = params.muscle.l_mtc_ref_m
+    # both muscles' lengths over the whole range: the flexor shortens with flexion,
+    # the extensor lengthens, so the span is r times the larger excursion from theta_ref
+    span = r * max(hi - th_ref, th_ref - lo)
+    lmin = lref - span - 1e-3
+    lmax = lref + span + 1e-3
+    lens = np.linspace(lmin, lmax, nl)
+    egrid = np.concatenate([np.linspace(0, 5, 201)[:-1], np.linspace(5, 100, 381)])
+    F = K.static_force(egrid[None, :], lens[:, None], params)  # (nl, ne)
+    mvc_ref = float(K.static_force(100.0, lref, params))
+    df = float(F[:, -1].max()) / (nf - 1)
+    fgrid = np.arange(nf) * df
+    table = np.empty((nl, nf))
+    for i in range(nl):
+        f = np.maximum.accumulate(F[i])  # monotone by construction; guard round-off
+        table[i] = np.interp(fgrid, f, egrid)
+    table.setflags(write=False)
+    return table, np.array([lmin, lens[1] - lens[0], df]), mvc_ref
+
+
+def _einv(force, lmtc, table, grid):
+    """The inverse static relation E(l_mtc, F) over arrays of one shape."""
+    f = np.ascontiguousarray(force, float)
+    l = np.ascontiguousarray(np.broadcast_to(lmtc, f.shape), float)
+    return K.interp_excitation_many(f.ravel(), l.ravel(), table, *grid).reshape(f.shape)
+
+
+# the feed-forward's learning (feedforward_excitation): the excitation error is applied
+# FF_LEAD_S earlier (about the activation's rise: tau_act 89 ms less the CE's response),
+# at FF_GAIN of it per iteration (0.5: the half-step that converged in every plan we
+# tried; 1 oscillated), low-passed zero-phase at FF_CUTOFF_HZ (the "Q filter" that keeps
+# learning from chasing what no excitation can give: the force steps where a unit is
+# recruited at its minimum rate)
+FF_LEAD_S = 0.06
+FF_GAIN = 0.5
+FF_CUTOFF_HZ = 5.0
+# a fixed number of iterations, not a stopping rule: the result must vary smoothly with
+# the time step and the plan (a "best iterate" or a tolerance test would switch between
+# iterates).  The low-passed force error falls from ~7 N to its floor, the recruitment
+# steps' ~1-2 N, within 5 iterations at every plan we tried (5-20 deg/s, 0-8 N m)
+FF_ITERATIONS = 8
+
+
+def _noise_free(params: ModelParams) -> ModelParams:
+    """params without the noise sources the internal model and the impedance probe
+    leave out: ISI noise and the common synaptic input."""
+    return dataclasses.replace(params, pool=dataclasses.replace(params.pool, isi_cv=0.0, common_input_sd=0.0))
+
+
+def _lmtc(params, plant, theta):
+    """(..., 2): the flexor's and extensor's musculotendon lengths (m) at joint angles
+    theta (rad): the flexor shortens with flexion, the extensor lengthens."""
+    r_f, r_e = plant.moment_arms_m
+    d = np.asarray(theta, float) - math.radians(params.plant.theta_ref_deg)
+    lref = params.muscle.l_mtc_ref_m
+    return np.stack([lref - r_f * d, lref + r_e * d], axis=-1)
+
+
+def _muscle_forces(plant, tau, cc):
+    """(..., 2): the flexor's and extensor's forces (N) for the joint torque tau (N m)
+    above the co-contraction cc (N, scalar or like tau): the agonist carries it."""
+    r_f, r_e = plant.moment_arms_m
+    cc = np.broadcast_to(cc, np.shape(tau))
+    return np.stack([cc + np.maximum(tau, 0.0) / r_f, cc + np.maximum(-tau, 0.0) / r_e], axis=-1)
+
+
+class _InternalModel:
+    """The controller's internal model along a plan: the noise-free muscles (no ISI
+    noise, no common input), every unit stimulated at its noise-free mean rate (rate
+    mode), their CE and tendon moving with the planned l_mtc (m) and its rate (m/s)."""
+
+    def __init__(self, params, plant, theta, w, dt):
+        self.params = _noise_free(params)
+        self.dt = dt
+        r_f, r_e = plant.moment_arms_m
+        self.lm = _lmtc(self.params, plant, theta)
+        self.vm = np.stack([-r_f * w, r_e * w], axis=1)
+
+    def start(self, e0):
+        """A fresh state in equilibrium at excitations e0 (2,) and the plan's first length."""
+        keys = np.zeros((1, 2, self.params.pool.n_units), np.uint64)  # rate mode draws nothing
+        st, (rte, fmax, kse), mp = engine.build_state(self.params, keys, np.asarray(e0, float)[None, :],
+                                                      self.lm[:1])
+        mus = K.conform(K.MuscleIn(rte=rte, fmax=fmax, kse=kse, keys=keys, mp=mp, isi_cv=np.zeros(2),
+                                   rate_mode=np.ones(2, np.uint8)))
+        return mus, st
+
+    def forces(self, E, run=None, k0=0):
+        """(len(E), 2) forces (N) with excitations E (len(E), 2) from step k0 on, from
+        run = (mus, st) (a fresh start at E[0] if None; the state advances in place)."""
+        mus, st = run if run is not None else self.start(E[0])
+        k1 = k0 + E.shape[0]
+        F = np.empty((E.shape[0], 2))
+        K.run_muscles_along(self.dt, np.ascontiguousarray(E), np.ascontiguousarray(self.lm[k0:k1]),
+                            np.ascontiguousarray(self.vm[k0:k1]), mus, st, F)
+        return F
+
+    def muscle_damping(self, plant, E):
+        """(len(E),) the muscles' share of the joint's damping (N m s/rad) along a
+        fresh run with excitations E: r_f^2 and r_e^2 times each muscle's
+        force-velocity damping at each step (kernels.run_muscles_along_damping)."""
+        mus, st = self.start(E[0])
+        F, D = np.empty((E.shape[0], 2)), np.empty((E.shape[0], 2))
+        K.run_muscles_along_damping(self.dt, np.ascontiguousarray(E), np.ascontiguousarray(self.lm),
+                                    np.ascontiguousarray(self.vm), mus, st, F, D)
+        r = np.asarray(plant.moment_arms_m, float)
+        return D @ (r * r)
+
+
+def feedforward_excitation(params, plant, theta, w, f_need, *, lead_s=FF_LEAD_S, gain=FF_GAIN,
+                           cutoff_hz=FF_CUTOFF_HZ, iterations=FF_ITERATIONS, dt=None):
+    """Excitations (nsteps, 2) that make the noise-free muscles deliver the forces
+    f_need (nsteps, 2: flexor, extensor, N) along the planned angle theta (rad) and
+    speed w (rad/s), sampled at dt (s; default plant.dt).
+
+    The internal model is the muscle model itself without its noise: every unit
+    stimulated at its noise-free mean rate (rate mode), its CE and tendon moving
+    with the planned l_mtc and its rate.  So force-velocity, the tendon and the
+    activation dynamics are all in it: in the steady state of the constant-speed
+    phase the excitation is the one that gives F at l_mtc and at the planned muscle
+    velocity, and on the ramps it leads the activation.  The inverse is found by
+    iterative learning control (Arimoto, Kawamura & Miyazaki 1984; the Q-filtered
+    form of Bristow, Tharayil & Alleyne 2006): start from the static inverse
+    E(l_mtc, F); run the internal model; add gain x the excitation error (the
+    static inverse of the wanted force less that of the force obtained), low-passed
+    at cutoff_hz, lead_s earlier; repeat `iterations` times.
+
+    What it cannot remove: a unit is recruited at its minimum rate, so the static
+    force jumps at each threshold (0.4 N for the smallest unit, ~9 N at 300 N), and
+    a force inside such a step is not held by any steady excitation
+    (cocontraction_schedule works around the steps).
+
+    Returns (E, info): info = {"iterations", "residual_force_error_n"} (the largest
+    low-passed force error of the internal model with E)."""
+    E, _, info = _learn_excitation(params, plant, theta, w, f_need, lead_s=lead_s, gain=gain,
+                                   cutoff_hz=cutoff_hz, iterations=iterations, dt=dt)
+    return E, info
+
+
+def _learn_excitation(params, plant, theta, w, f_need, *, lead_s=FF_LEAD_S, gain=FF_GAIN,
+                      cutoff_hz=FF_CUTOFF_HZ, iterations=FF_ITERATIONS, dt=None):
+    """feedforward_excitation's learning: (E, the internal model's forces with E, info)."""
+    from scipy import signal
+
+    dt = plant.dt if dt is None else dt
+    # the internal model is noise-free: no common synaptic input either
+    model = _InternalModel(params, plant, theta, w, dt)
+    table, grid, _ = inverse_table(model.params, plant)
+    lm = model.lm
+    e_target = _einv(f_need, lm, table, grid)
+    E = e_target.copy()
+    d = max(1, int(round(lead_s / dt)))
+    sos = signal.butter(2, cutoff_hz, fs=1.0 / dt, output="sos")
+    for it in range(iterations + 1):
+        F = model.forces(E)
+        if it == iterations:
+            break
+        dE = signal.sosfiltfilt(sos, e_target - _einv(F, lm, table, grid), axis=0)
+        E[:-d] += gain * dE[d:]
+        E[-d:] += gain * dE[-1:]
+        np.clip(E, 0.0, 100.0, out=E)
+    err = float(np.abs(signal.sosfiltfilt(sos, f_need - F, axis=0)).max())
+    return E, F, {"iterations": iterations, "residual_force_error_n": err}
+
+
+# The co-contraction schedule (cocontraction_schedule; docs/model.md §6.3.2).  The
+# levels: FF_CC_LEVELS evenly over +-controller.cocontraction_span_pct of the
+# co-contraction (9 over +-10 %: steps of 2.5 %, ~1 N at the default 39 N, finer than
+# the ~1.6 N rate-coded range between two recruitment steps there).  A level is chosen
+# every FF_CC_SEGMENT_S (a sixth of the 3 s CV window, so the accumulated lag is
+# corrected several times within any window, and longer than a switch's force
+# transient); a switch ramps the excitations over FF_CC_CROSSFADE_S (about the
+# activation's rise) and must leave FF_CC_SWITCH_DEG less lag than staying: the old
+# 0.001 N m s converted at the ~5 N m s/rad it was chosen at (0.011 deg), a thirtieth
+# of the 0.3 deg a 5 % mean-speed error at 2 deg/s accumulates in 3 s; it only keeps
+# the schedule from switching for nothing.
+FF_CC_LEVELS = 9
+FF_CC_SEGMENT_S = 0.5
+FF_CC_CROSSFADE_S = 0.1
+FF_CC_SWITCH_DEG = 0.01
+
+
+def _map_cores(fn, items) -> list:
+    """[fn(x) for x in items], run in up to os.cpu_count() threads (fn's work must be
+    numba code that releases the GIL, and independent per item); the results in
+    items' order, so identical to the loop's."""
+    items = list(items)
+    n = min(len(items), os.cpu_count() or 1)
+    if n <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(max_workers=n, thread_name_prefix="neuroelbow-ff") as ex:
+        return list(ex.map(fn, items))
+
+
+def cocontraction_schedule(params, plant, theta, w, tau, cc, span_pct, dt=None, b_ext=0.0):
+    """Excitations (nsteps, 2) for the plan's torque tau (N m) above a co-contraction
+    that varies within +-span_pct % of cc (N, scalar or per step), so that the
+    internal model's predicted lag of the arm behind the plan stays near zero (plan
+    sampled at dt, s; default plant.dt).  b_ext: the joint's damping besides the
+    muscles' (N m s/rad, scalar or per step: passive, and the field's).
+
+    Why: a unit is recruited at its minimum rate, so each muscle's force steps at
+    every recruitment threshold; near the default co-contraction (39 N) a step
+    (~2.4 N) is wider than the rate-coded range between two steps (~1.6 N), and no
+    steady excitation gives a force inside one.  With a fixed co-contraction the
+    internal model's joint torque errs by up to ~0.03 N m for seconds (0.8 N of
+    muscle force), and at 2 deg/s, where the co-contracted muscles' force-velocity
+    damping is ~5 N m s/rad, the arm's mean speed over a 3 s window by up to 12 %.
+    Moving both muscles' forces together moves each across its own steps, and
+    somewhere within +-10 % of the co-contraction both are in range.
+
+    How: learn the excitations (feedforward_excitation) at FF_CC_LEVELS levels of
+    co-contraction; then run the internal model once more, and every FF_CC_SEGMENT_S
+    choose the level that leaves the least lag at the segment's end (error feedback:
+    the rule of a delta-sigma modulator, Inose, Yasuda & Murakami 1962).  The lag is
+    the integral of the torque error over the joint's damping B(t) (the muscles'
+    force-velocity damping along the nominal level's run,
+    kernels.run_muscles_along_damping, plus b_ext): the arm is damping-dominated,
+    so a torque error e moves it at e / B.  B is ~5 N m s/rad at rest and ~2 at 5
+    deg/s, so an impulse (the integral of e alone, the earlier rule) made during the
+    hold was cancelled in motion at a third of the damping and overshot.  Each
+    candidate is run over the segment from the run's own state, its crossfade
+    (FF_CC_CROSSFADE_S) from the current level included: a level's own run from the
+    start mispredicts the segment after a switch by up to 0.6 deg.  The first
+    segment is chosen alike, each level starting at its own equilibrium.
+
+    Returns (E, info): info = {"iterations", "cocontraction_levels",
+    "cocontraction_switches", "torque_impulse_error_max_nms" (the largest
+    accumulated torque error of the internal model's run), "angle_lag_max_deg" (its
+    largest predicted lag)}.  Cost: 9 learnings and 9 runs of the internal model."""
+    r_f, r_e = plant.moment_arms_m
+    dt = plant.dt if dt is None else dt
+    n = tau.size
+    ccs = np.broadcast_to(cc, tau.shape)
+    model = _InternalModel(params, plant, theta, w, dt)
+    factors = 1.0 + span_pct / 100.0 * np.linspace(-1.0, 1.0, FF_CC_LEVELS)
+
+    def torque_error(F, k0=0):  # the internal model's joint torque less the plan's (N m), from step k0
+        return r_f * F[:, 0] - r_e * F[:, 1] - tau[k0:k0 + F.shape[0]]
+
+    # the levels' learnings are independent (each its own internal-model runs, numba
+    # without the GIL): learned side by side on the cores, the same numbers in order
+    learned = _map_cores(lambda fac: _learn_excitation(params, plant, theta, w, _muscle_forces(plant, tau, fac * ccs),
+                                                       dt=dt), factors)
+    levels = [E_j for E_j, _, _ in learned]
+    seg = max(1, int(round(FF_CC_SEGMENT_S / dt)))
+    xf = max(1, int(round(FF_CC_CROSSFADE_S / dt)))
+    starts = np.arange(0, n, seg)
+    nominal = FF_CC_LEVELS // 2
+    # the joint's damping along the plan (N m s/rad): the muscles' force-velocity
+    # damping at the nominal level (the internal model's state) plus b_ext; a torque
+    # error e then moves the damping-dominated arm at e / B, so the angle's lag is
+    # the integral of e / B, not of e (B is ~5 at rest and ~2 at 5 deg/s)
+    bj = model.muscle_damping(plant, levels[nominal]) + np.broadcast_to(b_ext, tau.shape)
+    E = np.empty((n, 2))
+    switch_cost = math.radians(FF_CC_SWITCH_DEG)
+    cur, run, lag, impulse, worst, worst_nms, switches = nominal, None, 0.0, 0.0, 0.0, 0.0, 0
+    for s, k0 in enumerate(starts):
+        k1 = min(n, k0 + seg)
+        best = None
+        # each candidate level run over the segment from the run's own state (its
+        # crossfade from the current level included): the lag it would leave
+        for j in range(FF_CC_LEVELS):
+            Ej = levels[j][k0:k1].copy()
+            if s and j != cur:
+                x = min(xf, k1 - k0)
+                wgt = ((np.arange(x) + 0.5) / x)[:, None]
+                Ej[:x] = (1.0 - wgt) * levels[cur][k0:k0 + x] + wgt * levels[j][k0:k0 + x]
+            rj = (run[0], type(run[1])(*(a.copy() for a in run[1]))) if s else model.start(levels[j][0])
+            err = torque_error(model.forces(Ej, rj, k0), k0)
+            acc = lag + np.cumsum(err / bj[k0:k1]) * dt
+            cost = abs(float(acc[-1])) + switch_cost * (s > 0 and j != cur)
+            if best is None or cost < best[0]:
+                best = (cost, j, Ej, rj, err, acc)
+        _, nxt, E[k0:k1], run, err, acc = best
+        switches += s > 0 and nxt != cur
+        cur = nxt
+        imp = impulse + np.cumsum(err) * dt
+        worst = max(worst, float(np.abs(acc).max()))
+        worst_nms = max(worst_nms, float(np.abs(imp).max()))
+        lag, impulse = float(acc[-1]), float(imp[-1])
+    return E, {"iterations": learned[-1][2]["iterations"], "cocontraction_levels": FF_CC_LEVELS,
+               "cocontraction_switches": switches, "torque_impulse_error_max_nms": worst_nms,
+               "angle_lag_max_deg": math.degrees(worst)}
+
+
+_PLAN_MEMO: dict = {}
+PLAN_MEMO_BYTES = 64 * 2 ** 20
+
+
+def forget_learned_plans() -> None:
+    """Empty the memo of learned plans (the next build_inputs learns its plan again:
+    the benchmark's measure of the learning's cost)."""
+    _PLAN_MEMO.clear()
+
+
+def _dynamic_plan(params, plant, theta, w, tau, cc, b_ext=0.0):
+    """Memoised _learn_plan: the attribution variants, the impedance twins and a
+    sweep's repeated cells reuse the feed-forward of the same plan.  The key is
+    everything the internal model reads (not the ISI noise or the feedback)."""
+    import hashlib
+
+    ident = dataclasses.replace(_noise_free(params), controller=dataclasses.replace(params.controller, feedback=False))
+    h = hashlib.sha256()
+    for a in (theta, w, tau, np.broadcast_to(cc, tau.shape), np.broadcast_to(b_ext, tau.shape)):
+        h.update(np.ascontiguousarray(a, float).tobytes())
+    key = (ident, plant.dt, plant.moment_arms_m, h.hexdigest())
+    if key not in _PLAN_MEMO:
+        _PLAN_MEMO[key] = _learn_plan(params, plant, theta, w, tau, cc, b_ext)
+        # oldest out first, beyond PLAN_MEMO_BYTES (a study's chunks mix conditions,
+        # so its plans must outlive a chunk; one 37.5 s plan is 0.6 MB)
+        while len(_PLAN_MEMO) > 1 and sum(v[0].nbytes for v in _PLAN_MEMO.values()) > PLAN_MEMO_BYTES:
+            _PLAN_MEMO.pop(next(iter(_PLAN_MEMO)))
+    E, info = _PLAN_MEMO[key]
+    return E.copy(), dict(info)
+
+
+# the feed-forward is learned at this step whatever the plant's (and resampled to it),
+# so that a run at another time step gets the same plan: the co-contraction schedule's
+# choices are discrete, and the internal model's rounding at another step would move
+# them (and the arm's mean speed, within the schedule's ~3 % tracking band)
+FF_LEARN_DT_S = 1e-3
+
+
+def _learn_plan(params, plant, theta, w, tau, cc, b_ext=0.0):
+    """controller.feedforward = "dynamic": each muscle's force (its co-contraction
+    plus its share of the plan's torque) turned into excitations by the internal
+    model, at FF_LEARN_DT_S: along the co-contraction schedule
+    (cocontraction_schedule) where controller.cocontraction_span_pct > 0, else at the
+    fixed co-contraction (feedforward_excitation).  Returns ((2, nsteps)
+    excitations at plant.dt, info)."""
+    dt = plant.dt
+    if not math.isclose(dt, FF_LEARN_DT_S, rel_tol=1e-12):
+        t = np.arange(theta.size) * dt
+        t1 = np.arange(int(math.floor(t[-1] / FF_LEARN_DT_S + 1e-9)) + 1) * FF_LEARN_DT_S
+        at = lambda x: np.interp(t1, t, np.broadcast_to(x, t.shape))  # noqa: E731
+        E1, info = _learn_plan_at(params, plant, at(theta), at(w), at(tau), at(cc), FF_LEARN_DT_S, at(b_ext))
+        return np.ascontiguousarray(np.stack([np.interp(t, t1, E1[m]) for m in range(2)])), info
+    return _learn_plan_at(params, plant, theta, w, tau, cc, dt, b_ext)
+
+
+def _learn_plan_at(params, plant, theta, w, tau, cc, dt, b_ext=0.0):
+    span = params.controller.cocontraction_span_pct
+    if span > 0 and np.any(np.asarray(cc) > 0):
+        E, info = cocontraction_schedule(params, plant, theta, w, tau, cc, span, dt=dt, b_ext=b_ext)
+    else:
+        E, info = feedforward_excitation(params, plant, theta, w, _muscle_forces(plant, tau, cc), dt=dt)
+    return np.ascontiguousarray(E.T), info
