@@ -103,13 +103,14 @@ def bench_studies(log=print, rss_trials=STUDY_RSS_TRIALS) -> dict:
     import json
 
     from . import study as S
+    from .study_spec import condition_model, condition_nsteps
 
     out = {}
     st = S.validate_study({**BENCH_STUDY, "trials": 16})
     S.run_study(S.validate_study({**BENCH_STUDY, "trials": 1, "factors": {"speed_deg_s": [5.0]}}))  # warm
     # the isometric fused loop on the same trials x steps (E = 20), side by side
-    model = S._model(S._params_key(st, "base"), st["mjcf"]["xml"])
-    n = S._nsteps(st, st["conditions"][0])
+    model = condition_model(st, st["conditions"][0])
+    n = condition_nsteps(st, st["conditions"][0])
     T = st["trials"] * len(st["conditions"])
     keys = engine.trial_keys(0, engine.STREAM_LEVELS, np.arange(T), 2, model.params.pool.n_units)
     e = np.zeros((T, 2))

@@ -77,15 +77,15 @@ def condition_analysis(study: dict, ci: int, numba_threads: int | None = None) -
     a Dask worker)."""
     import numba
 
-    from . import study as S
     from .movement import run_flexion
+    from .study_spec import condition_model, flex_parts
 
     if numba_threads:
         numba.set_num_threads(max(1, min(int(numba_threads), numba.config.NUMBA_NUM_THREADS)))
     c = study["conditions"][ci]
     s = study["settings"]
-    model = S._condition_model(study, c)
-    plan, fld = S._flex_parts(study, c)
+    model = condition_model(study, c)
+    plan, fld = flex_parts(study, c)
     results, _, _ = run_flexion(model.params, model.plant, plan, fld, trials=study["trials"], seed=study["seed"],
                                 window_s=s["window_s"], attribute=wants(study, ci, "attribution"),
                                 probe_impedance=wants(study, ci, "impedance"))

@@ -19,6 +19,7 @@ import pytest
 
 import neuroelbow as ne
 from neuroelbow import study as S
+from neuroelbow import study_chunks
 
 # short flexions: 20-25 deg/s over 40 deg leave 1.5-1.2 s at constant speed, 1 s CV window
 FLEX = {"scenario": "flex", "trials": 2, "seed": 3, "window_s": 1.0, "amplitude_deg": 40.0,
@@ -87,7 +88,7 @@ def test_a_study_learns_each_plan_once(monkeypatch):
     orig = feedforward._learn_plan
     monkeypatch.setattr(feedforward, "_learn_plan", lambda *a: learned.append(1) or orig(*a))
     monkeypatch.setattr(feedforward, "_PLAN_MEMO", {})
-    S._flex_inputs.cache_clear()  # conditions an earlier test's study built in this process
+    study_chunks._flex_inputs.cache_clear()  # conditions an earlier test's study built in this process
     study = S.validate_study({**FLEX, "factors": {**FLEX["factors"], "resistance_nm": [0.5, 1.0, 1.5, 2.0, 2.5]}})
     S.run_study(study, chunk_trials=3)
     assert len(learned) == 2 * 5 * 2  # speeds x resistances x fields, every one a different plan

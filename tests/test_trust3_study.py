@@ -309,7 +309,9 @@ def test_validation_checks_each_plan_once(monkeypatch):
 
 
 def test_a_slow_validation_shows_progress(monkeypatch, tmp_path):
-    monkeypatch.setattr(S, "VALIDATE_PROGRESS_S", 0.0)
+    from neuroelbow import study_spec
+
+    monkeypatch.setattr(study_spec, "VALIDATE_PROGRESS_S", 0.0)
     (tmp_path / "s.toml").write_text(ISO_TOML)
     lines = []
     S.load_study(tmp_path / "s.toml", log=lines.append)
