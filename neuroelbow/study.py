@@ -59,8 +59,9 @@ from .study_chunks import ChunkPlan, _iso_reference, default_chunk_trials, plan_
 from .study_resume import _done_chunks, _read_meta, _read_part, _remove_stale_temporaries
 from .study_spec import (FLEX_UNITS, ISO_UNITS, NORMALISED_KEYS, STUDY_FORMAT, condition_nsteps,  # noqa: F401
                          load_study, validate_study)
-from .study_tables import (_add_sums, _conditions_frame, _fresh_dir, _part_name, _read_sums, _recording_name,
-                           _table, _units, _write_parquet, _write_recording, _write_sums)
+from .study_tables import (_add_sums, _conditions_frame, _fresh_dir, _part_name, _read_recording, _read_sums,
+                           _read_table_file, _recording_name, _table, _units, _write_parquet, _write_recording,
+                           _write_sums)
 
 # the study's parts: study_spec (the file, its validation, its models), study_chunks (the
 # chunk plan, one chunk's run), study_tables (tables, sums, recordings), study_resume
@@ -534,42 +535,6 @@ def replay_study(directory, out=None, scheduler=None):
                 s = int(np.flatnonzero(~((arr[k] == h[k]) | (np.isnan(arr[k]) & np.isnan(h[k]))))[0])
                 diffs.append(f"{name}.{ch}[{s}]: {arr[k][s]!r} vs {h[k][s]!r}")
     return new, diffs, notes
-
-
-def _read_table_file(p: Path, rows: int, what: str):
-    """A recorded table, read whole: ParameterError naming the file if it is missing,
-    damaged or holds another number of rows than study.json says."""
-    import pyarrow.parquet as pq
-
-    if not p.is_file():
-        raise ParameterError(f"replay: {str(p)!r} is missing; the study's tables are incomplete (run the study "
-                             f"again into a new --out)")
-    try:
-        t = pq.read_table(p).to_pandas()
-    except Exception as e:
-        msg = str(e).splitlines()[0] if str(e) else e.__class__.__name__
-        raise ParameterError(f"replay: {str(p)!r} is damaged ({msg[:160]})") from None
-    if len(t) != rows:
-        raise ParameterError(f"replay: {str(p)!r} holds {len(t)} rows, study.json says {rows} ({what}s); the file "
-                             f"is damaged or another study's")
-    return t
-
-
-def _read_recording(p: Path, nsteps: int) -> np.ndarray:
-    """A recorded trial's channels (NCHANNEL, nsteps), checked like a table."""
-    import pyarrow.parquet as pq
-
-    if not p.is_file():
-        raise ParameterError(f"replay: recording {str(p)!r} is missing (the study records this trial)")
-    try:
-        t = pq.read_table(p)
-        arr = np.stack([t.column(ch).to_numpy() for ch in K.CHANNELS]).astype(float)
-    except Exception as e:
-        msg = str(e).splitlines()[0] if str(e) else e.__class__.__name__
-        raise ParameterError(f"replay: recording {str(p)!r} is damaged ({msg[:160]})") from None
-    if arr.shape[1] != nsteps:
-        raise ParameterError(f"replay: recording {str(p)!r} holds {arr.shape[1]} steps, the trial has {nsteps}")
-    return arr
 
 
 def _as_input(study: dict) -> dict:

@@ -11,6 +11,7 @@ import numpy as np
 from . import __version__
 from . import kernels as K
 from .io import atomic_output
+from .params import ParameterError
 from .study_spec import FACTOR_UNITS, FLEX_CONDITION_UNITS, FLEX_FACTORS, FLEX_UNITS, ISO_FACTORS, ISO_UNITS
 
 
@@ -133,3 +134,39 @@ def _fresh_dir(outp: Path) -> bool:
         if not (p.name in ("parts", "recordings") and p.is_dir() and not p.is_symlink() and not any(p.iterdir())):
             return False
     return True
+
+
+def _read_table_file(p: Path, rows: int, what: str):
+    """A recorded table, read whole: ParameterError naming the file if it is missing,
+    damaged or holds another number of rows than study.json says."""
+    import pyarrow.parquet as pq
+
+    if not p.is_file():
+        raise ParameterError(f"replay: {str(p)!r} is missing; the study's tables are incomplete (run the study "
+                             f"again into a new --out)")
+    try:
+        t = pq.read_table(p).to_pandas()
+    except Exception as e:
+        msg = str(e).splitlines()[0] if str(e) else e.__class__.__name__
+        raise ParameterError(f"replay: {str(p)!r} is damaged ({msg[:160]})") from None
+    if len(t) != rows:
+        raise ParameterError(f"replay: {str(p)!r} holds {len(t)} rows, study.json says {rows} ({what}s); the file "
+                             f"is damaged or another study's")
+    return t
+
+
+def _read_recording(p: Path, nsteps: int) -> np.ndarray:
+    """A recorded trial's channels (NCHANNEL, nsteps), checked like a table."""
+    import pyarrow.parquet as pq
+
+    if not p.is_file():
+        raise ParameterError(f"replay: recording {str(p)!r} is missing (the study records this trial)")
+    try:
+        t = pq.read_table(p)
+        arr = np.stack([t.column(ch).to_numpy() for ch in K.CHANNELS]).astype(float)
+    except Exception as e:
+        msg = str(e).splitlines()[0] if str(e) else e.__class__.__name__
+        raise ParameterError(f"replay: recording {str(p)!r} is damaged ({msg[:160]})") from None
+    if arr.shape[1] != nsteps:
+        raise ParameterError(f"replay: recording {str(p)!r} holds {arr.shape[1]} steps, the trial has {nsteps}")
+    return arr
