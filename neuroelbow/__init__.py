@@ -17,9 +17,9 @@ try:  # seconds (numba, MuJoCo, SciPy): Ctrl-C meanwhile ends the command line i
     from .isometric import CalibrationError  # noqa: E402
     from .params import ModelParams, ParameterError  # noqa: E402
     from .plant import MJCFError  # noqa: E402
+    from .replayer import ReplayResult, replay  # noqa: E402
     from .scenarios import (  # noqa: E402
-        FIELDS, Field, FlexionResult, IsometricResult, Model, ReplayResult, SweepResult, flexion, isometric,
-        load_params, replay, sweep)
+        FIELDS, Field, FlexionResult, IsometricResult, Model, SweepResult, flexion, isometric, load_params, sweep)
     from .study import StudyResult, load_study, replay_study, run_study  # noqa: E402
 except KeyboardInterrupt:
     from .cli import interrupted_at_import

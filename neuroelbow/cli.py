@@ -324,7 +324,7 @@ def cmd_study(args) -> int:
 
 
 def cmd_replay(args) -> int:
-    from . import scenarios as api
+    from .replayer import replay
     from .report import print_result
 
     if Path(args.file).is_dir():
@@ -355,7 +355,7 @@ def cmd_replay(args) -> int:
         return 0
 
     out = _check_io(args, {"--json": args.json}, {"the replayed file": args.file})
-    rep = api.replay(args.file)
+    rep = replay(args.file)
     for n in rep.notes:
         _log(f"replay: note: {n}")
     print_result(rep.result.run)

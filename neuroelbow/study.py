@@ -194,7 +194,7 @@ def run_study(study, out=None, *, resume: bool = False, scheduler=None, chunk_tr
     checks every part's rows against the plan and every recording a done chunk owes
     (a missing or damaged recording runs its chunk again), and removes the
     temporary files of writes a SIGKILL cut short."""
-    from .scenarios import _int
+    from .inputs import _int
 
     if isinstance(study, dict):
         lacks = [k for k in NORMALISED_KEYS if k not in study]

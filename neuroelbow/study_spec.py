@@ -13,6 +13,7 @@ from pathlib import Path
 
 
 from . import study_analysis as A
+from .inputs import _int, _seed, validate_flex_inputs, validate_isometric_inputs
 from .params import ModelParams, ParameterError, bad_value
 
 
@@ -146,7 +147,7 @@ def _named_or_file(v: str, base, base_dir) -> ModelParams:
     """A shipped parameter set's name (neuroelbow.paramsets: resolved first, wherever
     the study file is), else a params file, relative to the study file."""
     from . import paramsets
-    from .scenarios import load_params
+    from .model import load_params
 
     if v in paramsets.names():
         return paramsets.load_named(v, base)
@@ -162,8 +163,6 @@ def validate_study(data: dict, base_dir=".", log=None) -> dict:
     the field, what the muscles can carry) before anything runs; conditions that
     share a plan share its checks.  log: called with a progress line every couple of
     seconds while the conditions are checked (a list of thousands of values)."""
-    from . import scenarios as S
-
     if not isinstance(data, dict):
         raise ParameterError("a study must be a table of name = value")
     if data.get("format", STUDY_FORMAT) != STUDY_FORMAT:
@@ -182,8 +181,8 @@ def validate_study(data: dict, base_dir=".", log=None) -> dict:
     for k in ("trials", "seed"):
         if k not in data:
             raise ParameterError(f"{k} is missing", name=k, value=None, what="is missing")
-    trials = S._int("trials", data["trials"], lo=1)
-    seed = S._seed(data["seed"])
+    trials = _int("trials", data["trials"], lo=1)
+    seed = _seed(data["seed"])
     sett = {k: data.get(k, v) for k, v in settings.items()}
     # parameters: [params] overrides the defaults; each named set overrides [params]
     # params: a table of overrides on the defaults, or (like a param_sets value) a
@@ -241,7 +240,7 @@ def validate_study(data: dict, base_dir=".", log=None) -> dict:
     order_sets = list(param_sets)
     conds.sort(key=lambda c: order_sets.index(c["param_set"]))  # stable: sets contiguous
     ct = data.get("chunk_trials")
-    chunk_trials = None if ct is None else S._int("chunk_trials", ct, lo=1)
+    chunk_trials = None if ct is None else _int("chunk_trials", ct, lo=1)
     _check_size(trials, len(conds))
     if not flex:
         kinds = {("excitation" if c["excitation"] is not None else "target") for c in conds}
@@ -308,11 +307,9 @@ def _check_conditions(study, conds, log) -> list:
 
 def _check_condition(study, c) -> dict:
     """One condition, validated as its scenario validates it; returns it normalised."""
-    from . import scenarios as S
-
     s = study["settings"]
     if study["scenario"] == "flex":
-        i = S.validate_flex_inputs({"amplitude_deg": s["amplitude_deg"], "start_deg": s["start_deg"],
+        i = validate_flex_inputs({"amplitude_deg": s["amplitude_deg"], "start_deg": s["start_deg"],
                                     "field": c["field"], "field_omega0_deg_s": s["field_omega0_deg_s"],
                                     "cocontraction_pct_mvc": c["cocontraction_pct_mvc"], "feedback": s["feedback"],
                                     "trials": study["trials"], "seed": study["seed"], "speed_deg_s": c["speed_deg_s"],
@@ -331,7 +328,7 @@ def _check_condition(study, c) -> dict:
 
         check_inputs(model.params, model.plant, plan, fld)  # refuses what the muscles cannot carry
         return out
-    i = S.validate_isometric_inputs({"excitation": c["excitation"], "target_mvc_pct": c["target_mvc_pct"],
+    i = validate_isometric_inputs({"excitation": c["excitation"], "target_mvc_pct": c["target_mvc_pct"],
                                      "trials": study["trials"], "duration_s": s["duration_s"],
                                      "discard_s": s["discard_s"], "seed": study["seed"]})
     from .isometric import IsometricProtocol
@@ -379,7 +376,7 @@ def _params_key(study, name) -> str:
 
 @functools.lru_cache(maxsize=16)
 def _model(params_json: str, mjcf_xml: str):
-    from .scenarios import Model
+    from .model import Model
 
     return Model(json.loads(params_json), mjcf_xml=mjcf_xml)
 
@@ -395,9 +392,9 @@ def condition_model(study, c):
 def _flex_model(params_json: str, mjcf_xml: str, cocontraction_pct_mvc, feedback):
     """A flexion condition's model (its co-contraction and feedback on the set's
     controller), built once per process: the conditions of a long factor list share it."""
-    from .scenarios import _controller_model
+    from .model import with_controller
 
-    return _controller_model(_model(params_json, mjcf_xml), cocontraction_pct_mvc, feedback)
+    return with_controller(_model(params_json, mjcf_xml), cocontraction_pct_mvc, feedback)
 
 
 def flex_parts(study, c):

@@ -170,7 +170,7 @@ def test_the_q0_brake_is_the_paper_models_damping_and_the_passive_set_has_none(d
 def test_decomposition_is_in_the_flexion_result():
     """flex --impedance: results["damping_nms_per_rad"] beside results["impedance"],
     whose damping is its total; a sweep row carries the parts as columns."""
-    from neuroelbow.scenarios import _flat
+    from neuroelbow.results import _flat
 
     p = load_named("passive")
     plant = Plant.load(p.plant)
