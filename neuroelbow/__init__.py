@@ -10,7 +10,7 @@ The Python API (see README, "Python"):
 The core (this package) imports neither rerun nor matplotlib; those live in ``viz``.
 """
 
-__version__ = "0.2.0"
+from .version import __version__  # noqa: E402
 
 try:  # seconds (numba, MuJoCo, SciPy): Ctrl-C meanwhile ends the command line in one line
     from .engine import ResourceError, SimulationError  # noqa: E402

@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from . import __version__
+from .version import __version__
 
 EXIT_USAGE = 2
 EXIT_SIGINT, EXIT_SIGTERM = 130, 143

@@ -9,7 +9,7 @@ import os
 from pathlib import Path
 
 
-from . import __version__
+from .version import __version__
 from .movement import inverse_table
 from .params import ModelParams, ParameterError, bad_value
 from .plant import Plant

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 
-from . import __version__
+from .version import __version__
 from .movement import Field
 from .params import ModelParams, ParameterError, bad_value
 from .model import Model, _path_arg

@@ -12,6 +12,26 @@ from .measures import defined
 from .model import Model
 from .movement import DAMPING_PARTS, FlexionPlan
 
+# The viewer layer (rerun) sits above the core, which never imports it: the viewer
+# package registers its recording writer as the entry point "rerun" of this group
+# (pyproject.toml's [project.entry-points]), and a result's record() looks it up, as
+# pandas finds its plotting backend
+RECORDERS_GROUP = "neuroelbow.recorders"
+
+
+def recording_writer():
+    """The installed recording writer (write_recording(path, *, scenario, res, trial,
+    plant, mvc_force_n, info, plan, detail, spawn)): the entry point "rerun" of
+    RECORDERS_GROUP.  RuntimeError where none is installed (a source tree used without
+    `pip install`)."""
+    from importlib.metadata import entry_points
+
+    eps = [e for e in entry_points(group=RECORDERS_GROUP) if e.name == "rerun"]
+    if not eps:
+        raise RuntimeError(f"no recording writer is installed (entry point 'rerun' of {RECORDERS_GROUP!r}); "
+                           "install the package (pip install .) to record")
+    return eps[0].load()
+
 
 # ======================================================================================
 # Results
@@ -110,7 +130,7 @@ class _Result:
         return write_json_atomic(path, self.run, name=name)
 
     def _record(self, path, *, scenario, trial, detail, spawn, plan=None, info=None, mvc=None):
-        from viz.record import write_recording  # the viewer layer sits above the core
+        write_recording = recording_writer()
 
         if self.raw is None:
             raise ValueError("this result kept no time series to record (run it with detail_trial / record)")

@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
+from .version import __version__
 from . import engine
 from . import kernels as K
 from . import study_analysis as A

@@ -22,33 +22,14 @@ import json
 import math
 from pathlib import Path
 
-__all__ = ["ANALYSES", "check_option", "wants", "asked", "wanted", "condition_analysis", "flatten", "analysis_path"]
+from .study_spec import ANALYSES, condition_model, flex_parts
 
-# the study options (top-level booleans of a flexion study file)
-ANALYSES = ("attribution", "impedance")
-
+__all__ = ["ANALYSES", "wants", "asked", "wanted", "condition_analysis", "flatten", "analysis_path"]
 
 # what a condition's analysis keeps of run_flexion's results: the attribution, the
 # impedance fit and its damping decomposition, and the condition's mean spectra (the
 # per-trial measures and the ensemble split are the chunks' own, in the tables)
 KEPT = ("attribution", "impedance", "damping_nms_per_rad", "spectra")
-
-
-def check_option(name: str, value, param_sets: dict):
-    """A study's attribution / impedance option: true, false, or a list of the
-    parameter sets whose conditions get it (an analysis costs runs: the attribution
-    4 more runs of every trial, so a study may ask it of some sets only)."""
-    from .params import ParameterError, bad_value
-
-    if value is True or value is False:
-        return value
-    if isinstance(value, list) and value and all(isinstance(v, str) for v in value):
-        bad = [v for v in value if v not in param_sets]
-        if bad:
-            raise ParameterError(f"{name}: parameter set(s) {', '.join(map(repr, bad))} not defined (defined: "
-                                 f"{', '.join(param_sets)})")
-        return sorted(set(value), key=list(param_sets).index)
-    raise bad_value(name, value, "must be true, false or a list of parameter-set names")
 
 
 def wants(study, ci: int, name: str) -> bool:
@@ -78,7 +59,6 @@ def condition_analysis(study: dict, ci: int, numba_threads: int | None = None) -
     import numba
 
     from .movement import run_flexion
-    from .study_spec import condition_model, flex_parts
 
     if numba_threads:
         numba.set_num_threads(max(1, min(int(numba_threads), numba.config.NUMBA_NUM_THREADS)))

@@ -254,8 +254,3 @@ def _iso_chunk(study, trials, params, plant, js, ref):
            "mean_force_mvc_pct": (100.0 * m["mean"] / mvc).tolist(), "joint_torque_nm": m["torque"].tolist(),
            "holding_torque_nm": m["hold"].tolist(), "joint_excursion_rad": m["angle_ptp"].tolist()}
     return res.hist, out, [n] * len(trials)
-
-
-# ======================================================================================
-# Tables
-# ======================================================================================

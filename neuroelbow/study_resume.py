@@ -125,8 +125,3 @@ def _done_chunks(outp: Path, study, chunks, old, log) -> dict:
                     log(f"study: {str(r)!r} is missing or damaged; running chunk {i} again")
                 del done[i]
     return done
-
-
-# ======================================================================================
-# Replay
-# ======================================================================================

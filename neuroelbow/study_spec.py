@@ -12,7 +12,6 @@ import time
 from pathlib import Path
 
 
-from . import study_analysis as A
 from .inputs import _int, _seed, validate_flex_inputs, validate_isometric_inputs
 from .params import ModelParams, ParameterError, bad_value
 
@@ -203,9 +202,9 @@ def validate_study(data: dict, base_dir=".", log=None) -> dict:
     param_sets = {"base": base.to_dict()}
     for name, v in sets_in.items():
         param_sets[name] = _param_set(name, v, base, base_dir)
-    for k in A.ANALYSES:  # true, false, or the parameter sets whose conditions get it
+    for k in ANALYSES:  # true, false, or the parameter sets whose conditions get it
         if k in sett:
-            sett[k] = A.check_option(k, sett[k], param_sets)
+            sett[k] = check_analysis_option(k, sett[k], param_sets)
     # conditions: crossed factors or explicit rows
     names = FLEX_FACTORS if flex else ISO_FACTORS
     defaults = FLEX_DEFAULTS if flex else ISO_DEFAULTS
@@ -413,6 +412,22 @@ def condition_nsteps(study, c) -> int:
     return int(round(s["duration_s"] / m.plant.dt))
 
 
-# ======================================================================================
-# Chunks
-# ======================================================================================
+
+
+# the study options (top-level booleans of a flexion study file)
+ANALYSES = ("attribution", "impedance")
+
+
+def check_analysis_option(name: str, value, param_sets: dict):
+    """A study's attribution / impedance option: true, false, or a list of the
+    parameter sets whose conditions get it (an analysis costs runs: the attribution
+    4 more runs of every trial, so a study may ask it of some sets only)."""
+    if value is True or value is False:
+        return value
+    if isinstance(value, list) and value and all(isinstance(v, str) for v in value):
+        bad = [v for v in value if v not in param_sets]
+        if bad:
+            raise ParameterError(f"{name}: parameter set(s) {', '.join(map(repr, bad))} not defined (defined: "
+                                 f"{', '.join(param_sets)})")
+        return sorted(set(value), key=list(param_sets).index)
+    raise bad_value(name, value, "must be true, false or a list of parameter-set names")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
+from .version import __version__
 from . import kernels as K
 from .io import atomic_output
 from .params import ParameterError
@@ -104,7 +104,7 @@ def _conditions_frame(study, trials_df, sums: dict | None = None):
 
 
 # ======================================================================================
-# Running a study
+# Recordings
 # ======================================================================================
 def _write_recording(outp: Path, c: int, j: int, hist: np.ndarray) -> None:
     import pyarrow as pa
