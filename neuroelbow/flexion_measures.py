@@ -10,28 +10,19 @@ import numpy as np
 from . import engine
 from . import kernels as K
 from . import measures as M
+from . import registry
+from .registry import band_column
 from .params import ParameterError
 from .flexion_plan import FlexionPlan
 
 
-MEASURE_KEYS = ("cv_speed_pct", "mean_speed_deg_s", "speed_peaks_per_s", "sparc", "ldlj",
-                "final_angle_error_deg", "mean_flexor_force_n", "mean_flexor_mvc_pct",
-                "mean_extensor_force_n", "mean_extensor_mvc_pct",
-                # issue 20: the SD beside the CV, the spectra's summaries, the active units
-                "sd_speed_deg_s", "reversal_fraction", "speed_peaks_per_s_sd", "accel_peak_hz",
-                "speed_power_above_20_hz_pct", "active_units_flexor", "active_units_extensor",
-                "recruited_units_flexor", "recruited_units_extensor")
-# the per-trial measure that is a table of the speed bands (measures.SPEED_BANDS_HZ):
-# {band: % of the speed variance}; flat tables (the study's) hold one column per band
+# the per-trial measures (neuroelbow.registry, where each is named, with its unit and
+# meaning); the speed bands are one measure here, a table {band: % of the speed
+# variance} (BAND_KEY), and one column per band in flat tables (the study's)
 BAND_KEY = "speed_band_power_pct"
-
-
-def band_column(band: str) -> str:
-    """The flat column of one speed band, e.g. "8-12" -> "speed_band_power_pct_8_12"."""
-    return f"{BAND_KEY}_{band.replace('-', '_')}"
-
-
 BAND_COLUMNS = tuple(band_column(b) for b in M.SPEED_BANDS_HZ)
+MEASURE_KEYS = tuple(n for n in registry.names("flex") if n not in BAND_COLUMNS)
+
 
 
 # the CV of speed is reported only where the arm tracked: a trial whose mean speed over

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 
+from . import registry
 from .inputs import _int, _seed, validate_flex_inputs, validate_isometric_inputs
 from .params import ModelParams, ParameterError, bad_value
 
@@ -47,25 +48,12 @@ CHUNK_BYTES = 256 * 1024 * 1024
 # engine.run of all 64 and 5.0e5 for the isometric fused loop at E = 20
 TRIALS_PER_CORE = 16
 
-ISO_UNITS = {"mean_force_n": "N", "sd_force_n": "N", "cv_force_pct": "%", "mean_force_mvc_pct": "% MVC",
-             "joint_torque_nm": "N m", "holding_torque_nm": "N m", "joint_excursion_rad": "rad"}
-FLEX_UNITS = {"cv_speed_pct": "%", "mean_speed_deg_s": "deg/s", "speed_peaks_per_s": "1/s",
-              "sparc": "1 (dimensionless)", "ldlj": "1 (dimensionless)", "final_angle_error_deg": "deg",
-              "mean_flexor_force_n": "N", "mean_flexor_mvc_pct": "% MVC", "mean_extensor_force_n": "N",
-              "mean_extensor_mvc_pct": "% MVC",
-              # issue 20 (movement.trial_measures; docs/model.md, measures)
-              "sd_speed_deg_s": "deg/s", "reversal_fraction": "1 (share of the CV window)",
-              "speed_peaks_per_s_sd": "1/s", "accel_peak_hz": "Hz", "speed_power_above_20_hz_pct": "% of speed variance",
-              "active_units_flexor": "units", "active_units_extensor": "units",
-              "recruited_units_flexor": "units (mean over the window)",
-              "recruited_units_extensor": "units (mean over the window)",
-              **{f"speed_band_power_pct_{b.replace('-', '_')}": f"% of speed variance ({b} Hz)"
-                 for b in ("0-2", "2-4", "4-8", "8-12", "12-20")}}
-# per condition of a flexion study (conditions.parquet; movement.condition_measures):
-# the speed variance split around the ensemble mean, from each chunk's sum of its
-# trials' speed windows (parts/chunk-*.sums.npz, so a resumed study has them too)
-FLEX_CONDITION_UNITS = {f"speed_variance_{k}": "deg^2/s^2" for k in
-                        ("total", "common", "trial_to_trial", "common_corrected", "trial_to_trial_corrected")}
+# the per-trial columns' units (neuroelbow.registry: name, unit, meaning), and a flexion
+# study's per-condition speed variance split (conditions.parquet; from each chunk's sum
+# of its trials' speed windows, parts/chunk-*.sums.npz, so a resumed study has them too)
+ISO_UNITS = registry.units("isometric", study=True)
+FLEX_UNITS = registry.units("flex", study=True)
+FLEX_CONDITION_UNITS = registry.units("flex", per="condition", study=True)
 FACTOR_UNITS = {"speed_deg_s": "deg/s", "resistance_nm": "N m (load, coulomb) or N m s/rad (viscous)",
                 "field": "name", "cocontraction_pct_mvc": "% MVC", "param_set": "name", "excitation": "0..100",
                 "target_mvc_pct": "% MVC", "condition": "index", "trial": "index within the condition",

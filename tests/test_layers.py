@@ -35,6 +35,7 @@ LAYERS = [
     {"neuroelbow.kernels"},
     {"neuroelbow.pool", "neuroelbow.paramsets"},
     # leaves: parameters, plain measures, files, terminal tables, progress, the version
+    {"neuroelbow.registry"},
     {"neuroelbow.params", "neuroelbow.measures", "neuroelbow.io", "neuroelbow.report", "neuroelbow.progress",
      "neuroelbow.version"},
 ]
