@@ -83,8 +83,8 @@ MEASURES: tuple[Measure, ...] = (
     Measure("cv_force_pct", "%", "CV of the flexor's force over the kept window (100 SD / mean; by cv_method: "
             "the whole window, or the mean over detrended 1-s segments); null where the force is 0", _I),
     Measure("cv_force_zeroed_pct", "%", "CV of the force above the resting baseline (the same trial's mean force "
-            "at E = 0), as a dynamometer zeroed at rest reads it; not in isometric studies, which run no "
-            "baseline", _I, study=False),
+            "at E = 0), as a dynamometer zeroed at rest reads it, by cv_method; null where the level's force is "
+            "the baseline's", _I),
     Measure("mean_force_mvc_pct", "% MVC", "the mean force as % of the measured MVC", _I),
     Measure("joint_torque_nm", "N m", "mean joint torque of the muscles over the kept window", _I),
     Measure("holding_torque_nm", "N m", "mean torque of the constraint that holds the joint", _I),

@@ -76,9 +76,13 @@ def plan_chunks(study, chunk_trials: int) -> ChunkPlan:
 
 def _iso_reference(study, name) -> dict:
     """An isometric study's MVC force for parameter set name (E = 100, the first
-    min(trials, MVC_TRIALS) trials of the MVC stream) and, for %MVC levels, the
-    calibrated excitation of each target (on the same number of the levels' trials)."""
-    from .isometric import IsometricProtocol, calibrate, measure_mvc, _check_mvc
+    min(trials, MVC_TRIALS) trials of the MVC stream), for %MVC levels the calibrated
+    excitation of each target (on the same number of the levels' trials), and the
+    resting baseline (E = 0) of cv_force_zeroed_pct: one trial of the levels' stream.
+    At E = 0 no unit is recruited, so nothing is drawn and every trial's baseline is
+    the same number (neuroelbow.isometric runs it on every trial's keys and gets an
+    SD of 0; tests/test_study.py compares the two)."""
+    from .isometric import IsometricProtocol, _trial_measures, calibrate, measure_mvc, _check_mvc
 
     m = _model(_params_key(study, name), study["mjcf"]["xml"])
     s = study["settings"]
@@ -92,7 +96,11 @@ def _iso_reference(study, name) -> dict:
     if targets:
         e, _, _ = calibrate(m.params, m.plant, targets, mvc, proto, study["seed"])
         exc = {str(t): float(x) for t, x in zip(targets, e)}
-    return {"mvc_force_n": float(mvc), "calibrated_excitation": exc}
+    rest_proto = IsometricProtocol(trials=1, duration_s=s["duration_s"], discard_s=s["discard_s"])
+    keys = engine.trial_keys(study["seed"], engine.STREAM_LEVELS, np.arange(1), 2, m.params.pool.n_units)
+    rest = engine.run(m.params, m.plant, keys, rest_proto.nsteps(m.plant.dt), excitation=np.zeros((1, 2)))
+    base = float(_trial_measures(rest, rest_proto.first_kept(m.plant.dt))["mean"][0])
+    return {"mvc_force_n": float(mvc), "calibrated_excitation": exc, "resting_force_n": base}
 
 
 def run_chunk(study: dict, trials: list, references: dict | None = None, numba_threads: int | None = None,
@@ -232,12 +240,13 @@ def _flex_chunk(study, trials, params, plant, js, windows=False):
 def _iso_chunk(study, trials, params, plant, js, ref):
     """One batch of isometric trials of several levels (engine.run's per-trial
     excitations), measured as isometric.run_isometric measures them."""
-    from .isometric import IsometricProtocol, _trial_measures
+    from .isometric import IsometricProtocol, _trial_measures, cv_zeroed
     from .measures import defined
 
     conds = study["conditions"]
     s = study["settings"]
-    proto = IsometricProtocol(trials=1, duration_s=s["duration_s"], discard_s=s["discard_s"])
+    proto = IsometricProtocol(trials=1, duration_s=s["duration_s"], discard_s=s["discard_s"],
+                              cv_method=s.get("cv_method", "window"))  # absent in studies before it
     exc = [conds[c]["excitation"] if conds[c]["excitation"] is not None
            else ref["calibrated_excitation"][str(conds[c]["target_mvc_pct"])] for c, _ in trials]
     e = np.zeros((len(trials), 2))
@@ -246,11 +255,13 @@ def _iso_chunk(study, trials, params, plant, js, ref):
     keys = engine.trial_keys(study["seed"], engine.STREAM_LEVELS, js, 2, params.pool.n_units)
     n = proto.nsteps(plant.dt)
     res = engine.run(params, plant, keys, n, excitation=e)
-    m = _trial_measures(res, proto.first_kept(plant.dt))
+    m = _trial_measures(res, proto.first_kept(plant.dt), proto)
     mvc = ref["mvc_force_n"]
     out = {"excitation_used": [float(x) for x in exc],
            "mean_force_n": m["mean"].tolist(), "sd_force_n": m["sd"].tolist(),
            "cv_force_pct": defined(m["cv_pct"]),
+           "cv_force_zeroed_pct": defined(cv_zeroed(m, np.full(len(trials), ref["resting_force_n"]),
+                                                    proto.cv_method)),
            "mean_force_mvc_pct": (100.0 * m["mean"] / mvc).tolist(), "joint_torque_nm": m["torque"].tolist(),
            "holding_torque_nm": m["hold"].tolist(), "joint_excursion_rad": m["angle_ptp"].tolist()}
     return res.hist, out, [n] * len(trials)

@@ -32,7 +32,9 @@ FLEX_SETTINGS = {"amplitude_deg": 40.0, "start_deg": 40.0, "window_s": 3.0, "fee
                  # per-condition analyses (neuroelbow.study_analysis): each condition run once
                  # more with the variance attribution and/or the joint-impedance probe
                  "attribution": False, "impedance": False}
-ISO_SETTINGS = {"duration_s": 3.0, "discard_s": 1.0}
+# cv_method: how each trial's CV is computed (isometric.IsometricProtocol: "window", the
+# paper's, or "segments", detrended 1-s segments as Moritz et al. 2005)
+ISO_SETTINGS = {"duration_s": 3.0, "discard_s": 1.0, "cv_method": "window"}
 TOP_KEYS = {"scenario", "trials", "seed", "factors", "conditions", "params", "param_sets", "record",
             "chunk_trials", "mjcf"}
 # an isometric study's MVC (and a %MVC level's calibration) uses at most this many
@@ -317,10 +319,12 @@ def _check_condition(study, c) -> dict:
         return out
     i = validate_isometric_inputs({"excitation": c["excitation"], "target_mvc_pct": c["target_mvc_pct"],
                                      "trials": study["trials"], "duration_s": s["duration_s"],
-                                     "discard_s": s["discard_s"], "seed": study["seed"]})
+                                     "discard_s": s["discard_s"], "seed": study["seed"],
+                                     "cv_method": s["cv_method"]})
     from .isometric import IsometricProtocol
 
-    IsometricProtocol(trials=1, duration_s=s["duration_s"], discard_s=s["discard_s"]).validate(
+    IsometricProtocol(trials=1, duration_s=s["duration_s"], discard_s=s["discard_s"],
+                      cv_method=i["cv_method"]).validate(
         _model(_params_key(study, c["param_set"]), study["mjcf"]["xml"]).plant.dt)
     if i["excitation"] is not None and len(i["excitation"]) != 1 or \
             i["target_mvc_pct"] is not None and len(i["target_mvc_pct"]) != 1:

@@ -37,12 +37,12 @@ def test_study_tables_hold_exactly_the_registered_measures_with_their_units():
 
 
 def test_isometric_rows_hold_registered_measures_only():
-    """ne.isometric's per-trial rows: every measure registered (cv_force_zeroed_pct as
-    one that isometric studies do not hold)."""
+    """ne.isometric's per-trial rows: every measure registered, the CVs (total and
+    zeroed) among them."""
     for row in GOLDEN["isometric_mvc_paper"]["per_trial"]:
         extra = set(row) - ISO_ROW
         assert extra <= set(R.names("isometric")), extra - set(R.names("isometric"))
-        assert "cv_force_zeroed_pct" in extra and "cv_force_zeroed_pct" not in R.names("isometric", study=True)
+        assert {"cv_force_pct", "cv_force_zeroed_pct"} <= extra
 
 
 def test_every_measure_has_a_unit_a_meaning_and_one_name():

@@ -100,10 +100,14 @@ def test_isometric_study_equals_isometric(model):
     res = S.run_study(st, chunk_trials=4)
     iso = ne.isometric(model, excitation=[10.0, 40.0], trials=3, duration_s=0.4, discard_s=0.1, seed=1)
     alone = pd.DataFrame(iso.per_trial)
-    for k in ("mean_force_n", "sd_force_n", "cv_force_pct", "joint_torque_nm", "holding_torque_nm"):
+    for k in ("mean_force_n", "sd_force_n", "cv_force_pct", "cv_force_zeroed_pct", "joint_torque_nm",
+              "holding_torque_nm"):
         assert res.trials[k].tolist() == alone[k].tolist(), k
-    # the study's MVC is the isometric run's (the same min(trials, MVC_TRIALS) = 3 MVC trials)
+    # the study's MVC is the isometric run's (the same min(trials, MVC_TRIALS) = 3 MVC trials),
+    # and so is its resting baseline (one E = 0 trial; the isometric run's every trial gives it)
     assert res.run["references"]["base"]["mvc_force_n"] == iso.mvc_force_n
+    assert res.run["references"]["base"]["resting_force_n"] == iso.run["resting_force_n"]["mean"]
+    assert iso.run["resting_force_n"]["sd"] == 0.0
     # only the asked-for trial keeps its time series, and it is that trial's
     assert list(res.recordings) == [(1, 2)]
     assert res.recordings[(1, 2)].shape == (ne.engine.K.NCHANNEL, 400)
@@ -252,3 +256,22 @@ def test_isometric_mvc_targets_calibrate_as_isometric(model):
     assert ref["mvc_force_n"] == iso.mvc_force_n
     assert [ref["calibrated_excitation"][k] for k in ("10.0", "30.0")] == [lv["excitation"] for lv in iso.levels]
     assert res.trials["cv_force_pct"].tolist() == pd.DataFrame(iso.per_trial)["cv_force_pct"].tolist()
+
+
+def test_isometric_study_honours_cv_method():
+    """cv_method = "segments" in a study file: each trial's CV (total and zeroed) as
+    neuroelbow.isometric computes it with that method (the mean over detrended 1-s
+    segments), not the whole window's; an unknown method is refused up front."""
+    spec = {"scenario": "isometric", "trials": 2, "seed": 3, "duration_s": 2.2, "discard_s": 0.2,
+            "cv_method": "segments", "params": "common-drive", "factors": {"excitation": [30.0]}}
+    res = S.run_study(S.validate_study(spec), chunk_trials=2)
+    iso = ne.isometric(ne.Model("common-drive"), excitation=[30.0], trials=2, duration_s=2.2, discard_s=0.2,
+                       cv_method="segments", seed=3)
+    alone = pd.DataFrame(iso.per_trial)
+    for k in ("cv_force_pct", "cv_force_zeroed_pct"):
+        assert res.trials[k].tolist() == alone[k].tolist(), k
+    window = ne.isometric(ne.Model("common-drive"), excitation=[30.0], trials=2, duration_s=2.2, discard_s=0.2,
+                          seed=3)
+    assert res.trials["cv_force_pct"].tolist() != pd.DataFrame(window.per_trial)["cv_force_pct"].tolist()
+    with pytest.raises(ne.ParameterError, match="cv_method"):
+        S.validate_study({**spec, "cv_method": "fft"})
