@@ -3,9 +3,9 @@
 The elbow is held at 90 deg and the flexor is driven at constant excitation E, one
 level per target force: for each target %MVC, E is solved so that the mean flexor
 force hits the target (to 1 %).  Per trial the first `discard_s` are dropped and the
-mean, SD and CV of the rest are taken; the figure (viz.plots.plot_fig3) shows SD and
-CV of force against mean force, mean +- SD across trials, with Moritz et al. 2005's CV
-overlaid.  Writes DIR/fig3.png and DIR/isometric.json (`neuroelbow replay` re-runs it)
+mean, SD and CV of the rest are taken; the figure (neuroelbow.viz.plots.plot_fig3) shows
+SD and CV of force against mean force, mean +- SD across trials, with Moritz et al.
+2005's CV overlaid.  Writes DIR/fig3.png and DIR/isometric.json (`neuroelbow replay` re-runs it)
 and prints the table from `IsometricResult.to_frame()`.
 
 Run (after `pip install .`; from any directory):
@@ -20,7 +20,7 @@ from pathlib import Path
 import pandas as pd
 
 import neuroelbow as ne
-from viz.plots import plot_fig3
+from neuroelbow.viz.plots import plot_fig3
 
 REALISTIC = dict(target_mvc=[2, 5, 10, 20, 40], trials=20, duration_s=3.0, discard_s=1.0)
 QUICK = dict(target_mvc=[5, 20], trials=2, duration_s=1.5, discard_s=0.5)

@@ -7,27 +7,93 @@ The Python API (see README, "Python"):
     iso = ne.isometric(model, target_mvc=[2, 5, 10], trials=20, seed=0)
     iso.to_frame()
 
-The core (this package) imports neither rerun nor matplotlib; those live in ``viz``.
+The core (this package) imports neither rerun nor matplotlib; those live in
+``neuroelbow.viz`` (the folder ``viz/`` of the source tree), which the core never imports.
+
+Importing the package is cheap and changes nothing outside it: the names below
+(``ne.Model``, ``from neuroelbow import isometric``, ...) and the submodules
+(``ne.engine``) are imported when first used (PEP 562), so ``import neuroelbow``
+and ``neuroelbow --help`` load neither numba, MuJoCo nor SciPy.
 """
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 __version__ = "0.2.0"
 
-try:  # seconds (numba, MuJoCo, SciPy): Ctrl-C meanwhile ends the command line in one line
-    from .engine import ResourceError, SimulationError  # noqa: E402
-    from .isometric import CalibrationError  # noqa: E402
-    from .params import ModelParams, ParameterError  # noqa: E402
-    from .plant import MJCFError  # noqa: E402
-    from .scenarios import (  # noqa: E402
-        FIELDS, Field, FlexionResult, IsometricResult, Model, ReplayResult, SweepResult, flexion, isometric,
-        load_params, replay, sweep)
-    from .study import StudyResult, load_study, replay_study, run_study  # noqa: E402
-except KeyboardInterrupt:
-    from .cli import interrupted_at_import
-
-    interrupted_at_import()  # SystemExit(130) for the command; else raised again
-    raise
+# name -> the submodule that defines it
+_EXPORTS = {
+    "ResourceError": "engine", "SimulationError": "engine",
+    "CalibrationError": "isometric",
+    "ModelParams": "params", "ParameterError": "params",
+    "MJCFError": "plant",
+    **dict.fromkeys(("FIELDS", "Field", "FlexionResult", "IsometricResult", "Model", "ReplayResult", "SweepResult",
+                     "flexion", "isometric", "load_params", "replay", "sweep"), "scenarios"),
+    **dict.fromkeys(("StudyResult", "load_study", "replay_study", "run_study"), "study"),
+}
 
 __all__ = ["__version__", "Model", "ModelParams", "Field", "FIELDS", "isometric", "flexion", "sweep", "replay",
            "load_params", "IsometricResult", "FlexionResult", "SweepResult", "ReplayResult", "ParameterError",
            "SimulationError", "ResourceError", "CalibrationError", "MJCFError",
            "load_study", "run_study", "replay_study", "StudyResult"]
+
+if TYPE_CHECKING:  # for type checkers and editors; at run time __getattr__ imports them
+    from .engine import ResourceError, SimulationError
+    from .isometric import CalibrationError
+    from .params import ModelParams, ParameterError
+    from .plant import MJCFError
+    from .scenarios import (FIELDS, Field, FlexionResult, IsometricResult, Model, ReplayResult, SweepResult, flexion,
+                            isometric, load_params, replay, sweep)
+    from .study import StudyResult, load_study, replay_study, run_study
+
+
+def _source_checkout_viz() -> None:
+    """A source checkout run without installing (PYTHONPATH=the checkout): the viewers'
+    folder viz/ sits beside this package, and an install maps it to neuroelbow.viz
+    (pyproject.toml, [tool.setuptools.package-dir]).  Give it the same name here, as
+    an editable install's finder does: neuroelbow.viz is viz/__init__.py (a docstring,
+    no imports), its submodules are found in viz/.  Installed (no pyproject.toml beside
+    the package, neuroelbow/viz present) nothing happens."""
+    here = Path(__file__).resolve().parent
+    init = here.parent / "viz" / "__init__.py"
+    if (here.parent / "pyproject.toml").is_file() and init.is_file() and not (here / "viz").exists():
+        spec = importlib.util.spec_from_file_location(f"{__name__}.viz", init,
+                                                      submodule_search_locations=[str(init.parent)])
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module
+        spec.loader.exec_module(module)
+
+
+_source_checkout_viz()
+
+
+def __getattr__(name: str):
+    """ne.X for X in __all__, and ne.<submodule>: imported on first use, then kept."""
+    if name.startswith("__"):
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    try:  # seconds (numba, MuJoCo, SciPy): Ctrl-C meanwhile ends the command line in one line
+        if name in _EXPORTS:
+            value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+        else:
+            try:
+                value = importlib.import_module(f".{name}", __name__)
+            except ModuleNotFoundError as e:
+                if e.name != f"{__name__}.{name}":
+                    raise
+                raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    except KeyboardInterrupt:
+        from .cli import interrupted_at_import
+
+        interrupted_at_import()  # SystemExit(130) for the command; else raised again
+        raise
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

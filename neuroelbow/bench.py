@@ -53,8 +53,8 @@ def _best(f, repeat=3):
 def time_logging(repeat: int = 5) -> dict:
     """(g) Wall time (best of repeat) of simulating one closed-loop 20 s slow flexion
     with per-unit detail, and of logging it at full and at summary detail to an .rrd
-    (the viewer layer, viz.record, imported here only)."""
-    from viz.record import write_recording
+    (the viewer layer, neuroelbow.viz.record, imported here only)."""
+    from .viz.record import write_recording
 
     from .scenarios import Field, Model, flexion
 
@@ -160,7 +160,7 @@ def run_bench(log=print, repeat: int = 5, cold: bool = True, studies: bool = Tru
     L = len(BENCH_EXCITATIONS)
     ntrials = (L + 2) * protocol.trials  # levels + the resting-baseline (E = 0) and MVC trials
     work = ntrials * nsteps
-    log(f"bench: {ntrials} trials x {nsteps} steps = {work} trial-steps; {K.numba.get_num_threads()} threads")
+    log(f"bench: {ntrials} trials x {nsteps} steps = {work} trial-steps; {K.get_num_threads()} threads")
 
     # warm everything once (compilation or cache load is measured separately in (f))
     run_isometric(params, plant, excitations=[5.0], protocol=IsometricProtocol(trials=2, duration_s=0.1,
@@ -174,7 +174,7 @@ def run_bench(log=print, repeat: int = 5, cold: bool = True, studies: bool = Tru
     daddr = np.ascontiguousarray(trials.addrs[:, K.A_DATA])
     _mj_steps(mj_step_address(), plant.model._address, daddr, 2)
     t_mj_loop = _best(lambda: _mj_steps(mj_step_address(), plant.model._address, daddr, nsteps), repeat)
-    b = mjbatch.Batch(plant.model, ntrials, nthread=K.numba.get_num_threads())
+    b = mjbatch.Batch(plant.model, ntrials, nthread=K.get_num_threads())
     b.bind("eq_active")[:] = 1
     b.bind("qpos")[:] = np.pi / 2
     b.step(nstep=2)
@@ -211,13 +211,13 @@ def run_bench(log=print, repeat: int = 5, cold: bool = True, studies: bool = Tru
     # the same ratio on one thread, off and on alternately, as the median of the pairs:
     # the cost per trial-step with a core to spare (on 2 threads, anything else that
     # takes a core of a shared 2-core host, such as a spinning BLAS pool, shows too)
-    nthreads = K.numba.get_num_threads()
-    K.numba.set_num_threads(1)
+    nthreads = K.get_num_threads()
+    K.set_num_threads(1)
     try:
         pairs = [_best(lambda: muscles(p_ci), 1) / _best(lambda: muscles(params), 1)
                  for _ in range(max(repeat, 9))]
     finally:
-        K.numba.set_num_threads(nthreads)
+        K.set_num_threads(nthreads)
     ci_one_thread = float(np.median(pairs)) - 1.0
     log(f"(b') one thread, common input on against off, median of {len(pairs)} alternate pairs: "
         f"{100 * ci_one_thread:+.1f} %")
@@ -243,7 +243,7 @@ def run_bench(log=print, repeat: int = 5, cold: bool = True, studies: bool = Tru
         f"{t_straight:.1f} s scaled; speed-up {t_straight / t_a:.0f}x")
 
     out = {
-        "threads": K.numba.get_num_threads(),
+        "threads": K.get_num_threads(),
         "trial_steps": work,
         "a_isometric_protocol_s": t_a,
         "b_floor_s": floor,

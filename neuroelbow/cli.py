@@ -135,7 +135,7 @@ def _recording(args, outputs):
     if path is None and not spawn:
         return None
     if spawn:
-        from viz.display import display_available  # no rerun import: cheap, before the run
+        from .viz.display import display_available  # no rerun import: cheap, before the run
 
         if not display_available():
             raise UsageError("--spawn needs a display for rerun's viewer, and this session has none (DISPLAY / "
@@ -179,7 +179,7 @@ def cmd_isometric(args) -> int:
     if rec:
         _recorded(iso, rec, trial=rec[3])
     if out["--plot"]:
-        from viz.plots import plot_fig3
+        from .viz.plots import plot_fig3
 
         plot_fig3(iso.run, out["--plot"], baseline=args.baseline)
         print(f"wrote {out['--plot']}")
@@ -224,7 +224,7 @@ def _isometric_compare(args) -> int:
                           name="--json")
         print(f"wrote {out['--json']}")
     if out["--plot"]:
-        from viz.plots import plot_fig3_compare
+        from .viz.plots import plot_fig3_compare
 
         plot_fig3_compare(runs, out["--plot"], baseline=args.baseline)
         print(f"wrote {out['--plot']}")
@@ -250,7 +250,7 @@ def cmd_flex(args) -> int:
     print_result(fx.run)
     _write_json(fx, out["--json"])
     if out["--plot"]:
-        from viz.plots import plot_spectra
+        from .viz.plots import plot_spectra
 
         plot_spectra(fx.run, out["--plot"])
         print(f"wrote {out['--plot']}")
@@ -284,12 +284,12 @@ def cmd_sweep(args) -> int:
     if rec and sw.recorded is not None:
         _recorded(sw, rec)
     if out["--plot"] and sw.run["conditions"]:
-        from viz.plots import plot_sweep
+        from .viz.plots import plot_sweep
 
         plot_sweep(sw.run, out["--plot"])
         print(f"wrote {out['--plot']}")
     if out["--spectra-plot"] and sw.run["conditions"]:
-        from viz.plots import plot_spectra
+        from .viz.plots import plot_spectra
 
         plot_spectra(sw.run, out["--spectra-plot"])
         print(f"wrote {out['--spectra-plot']}")
@@ -393,7 +393,7 @@ def cmd_view(args) -> int:
     Ctrl-C (exit 130) or SIGTERM (143), which stop it (main prints the one line)."""
     import shlex
 
-    from viz.display import display_available  # no rerun import
+    from .viz.display import display_available  # no rerun import
 
     p = check_rrd(args.file)
     if args.port is not None and not args.web:
@@ -403,7 +403,7 @@ def cmd_view(args) -> int:
     if not args.web and not display_available():
         raise UsageError("view: no display for rerun's viewer (neither DISPLAY nor WAYLAND_DISPLAY is set); "
                          f"serve it to a browser instead: neuroelbow view --web {shlex.quote(args.file)}")
-    from viz.record import open_recording, wait_viewer  # the viewer shipped with the installed rerun-sdk
+    from .viz.record import open_recording, wait_viewer  # the viewer shipped with the installed rerun-sdk
 
     proc = open_recording(p, web=args.web, port=args.port)
     if args.web:
@@ -441,7 +441,7 @@ def cmd_demo(args) -> int:
     fx.to_json(names["flex.json"], name="--out")
     if rec:
         _recorded(fx, rec, trial=0)
-    from viz.plots import plot_fig3
+    from .viz.plots import plot_fig3
 
     plot_fig3(iso.run, names["fig3.png"])
     print(f"\ndone in {time.perf_counter() - t0:.1f} s; outputs:")
@@ -488,15 +488,50 @@ def cmd_params(args) -> int:
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line (and exit status 2), like every other error."""
+    """argparse, but a usage error is one line (and exit status 2), like every other error.
+
+    An option added with ``_fields_option`` gets the resistive fields' names (choices)
+    and the default one from :mod:`neuroelbow.movement` when its subcommand is parsed or
+    its help printed, not when the parser is built: that import loads numba and MuJoCo
+    (~1 s), which ``neuroelbow --help`` and the other subcommands do not need."""
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self._lazy_fields = []
+
+    def _fields_option(self, *flags, **kw):
+        action = self.add_argument(*flags, **kw)
+        self._lazy_fields.append(action)
+        return action
+
+    def _fill_fields(self):
+        if self._lazy_fields:
+            from .movement import DEFAULT_FIELD, FIELDS
+
+            for action in self._lazy_fields:
+                action.default, action.choices = DEFAULT_FIELD, FIELDS
+            self._lazy_fields = []
+
+    def parse_known_args(self, args=None, namespace=None):
+        self._fill_fields()
+        return super().parse_known_args(args, namespace)
+
+    def format_usage(self):
+        self._fill_fields()
+        return super().format_usage()
+
+    def format_help(self):
+        self._fill_fields()
+        return super().format_help()
 
     def error(self, message):
         self.exit(EXIT_USAGE, f"neuroelbow: error: {self.prog}: {message} (see {self.prog} --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from .movement import DEFAULT_FIELD, FIELDS
-
+def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
+    """The command line's parser.  lazy=True (the command itself): the resistive fields'
+    names are looked up when a subcommand that takes --field is parsed or its help is
+    printed (see _Parser); lazy=False: at once, for a complete parser to inspect."""
     p = _Parser(prog="neuroelbow", description="neuroelbow: force and movement "
                                 "variability of slow elbow movements (motor-unit pools, Hill muscles, MuJoCo)")
     p.add_argument("--version", action="version", version=f"neuroelbow {__version__}")
@@ -539,7 +574,7 @@ def build_parser() -> argparse.ArgumentParser:
     def flex_common(sp):
         sp.add_argument("--amplitude", default=40.0, type=number, help="flexion amplitude in deg (default 40)")
         sp.add_argument("--start", default=40.0, type=number, help="start angle in deg of flexion (default 40)")
-        sp.add_argument("--field", default=DEFAULT_FIELD, choices=FIELDS,
+        sp._fields_option("--field",  # default and choices: neuroelbow.movement's, filled in on use
                         help="resistive field: load = -R N m at every speed (default), coulomb = "
                              "-R tanh(omega / 1 deg/s) N m, viscous = -B omega (B in N m s/rad), none")
         sp.add_argument("--cocontraction", type=number,
@@ -622,6 +657,9 @@ def build_parser() -> argparse.ArgumentParser:
     prm.add_argument("--params", help="show the values of this parameter set NAME or TOML file")
     prm.add_argument("--list", action="store_true", help="list the shipped parameter sets")
     prm.set_defaults(func=cmd_params)
+    if not lazy:
+        for sp in sub.choices.values():
+            sp._fill_fields()
     return p
 
 
@@ -696,7 +734,7 @@ def _exit_now(signum, frame):
 
 
 def _main(argv) -> int:
-    parser = build_parser()
+    parser = build_parser(lazy=True)
     args = parser.parse_args(argv)
     from .engine import SimulationError
     from .io import NonFiniteResultError, Terminated

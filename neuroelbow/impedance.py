@@ -63,7 +63,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import signal
+
+# scipy.signal (~1 s to import) is imported in the functions that use it, so that
+# importing the package or its command line does not pay for it
 
 __all__ = ["pulse_torque", "analysis_window", "fit_impedance", "impedance_from_twins", "torque_share",
            "DEFAULT_AMPLITUDE_NM", "DEFAULT_DURATION_S", "DEFAULT_WINDOW_S", "DEFAULT_PRE_S"]
@@ -164,6 +166,8 @@ def _cumzoh(y: np.ndarray, dt: float) -> np.ndarray:
 
 def _simulate(inertia, b, k, tau, q0, w0, dt):
     """The fitted model (1) driven by tau as a zero-order hold, exact at the samples."""
+    from scipy import signal
+
     a = np.array([[0.0, 1.0], [-k / inertia, -b / inertia]])
     bm = np.array([[0.0], [1.0 / inertia]])
     ad, bd, *_ = signal.cont2discrete((a, bm, np.eye(2), np.zeros((2, 1))), dt, method="zoh")

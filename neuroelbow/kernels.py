@@ -78,9 +78,44 @@ from .pool import peak_forces, recruitment_thresholds, tendon_stiffness
 # Dask do.  "forksafe" picks TBB where it is installed, else numba's own workqueue.
 # workqueue is not thread-safe, so every parallel kernel is entered under one lock
 # (PARALLEL_LOCK): calls from several Python threads take turns instead of aborting.
-if "NUMBA_THREADING_LAYER" not in os.environ:
-    numba.config.THREADING_LAYER = "forksafe"
+# The layer is chosen where the kernels first run, not at import (importing the
+# package changes no library's configuration): numba reads THREADING_LAYER once, when
+# it first starts its thread pool -- a parallel kernel's first call (compiling it or
+# loading it from the cache) or numba.get/set_num_threads -- so every such entry of
+# the package goes through use_threading_layer first: pjit's wrapper, and
+# get_num_threads / set_num_threads below (use these, not numba's, before a run).
 PARALLEL_LOCK = threading.Lock()
+_LAYER_LOCK = threading.Lock()
+_LAYER_CHOSEN = False
+
+
+def use_threading_layer() -> None:
+    """Choose numba's threading layer ("forksafe") unless the user chose one (the
+    environment variable NUMBA_THREADING_LAYER, or numba.config.THREADING_LAYER set
+    to anything but "default"); once per process, before numba's pool starts.  If
+    numba's pool already started (a parallel numba function of the user's ran first),
+    the layer it started with stays: numba cannot change it."""
+    global _LAYER_CHOSEN
+    if _LAYER_CHOSEN:
+        return
+    with _LAYER_LOCK:
+        if not _LAYER_CHOSEN:
+            if "NUMBA_THREADING_LAYER" not in os.environ and numba.config.THREADING_LAYER == "default":
+                numba.config.THREADING_LAYER = "forksafe"
+            _LAYER_CHOSEN = True
+
+
+def get_num_threads() -> int:
+    """numba.get_num_threads, after choosing the threading layer (which starts numba's pool)."""
+    use_threading_layer()
+    return numba.get_num_threads()
+
+
+def set_num_threads(n: int) -> None:
+    """numba.set_num_threads, after choosing the threading layer (which starts numba's pool)."""
+    use_threading_layer()
+    numba.set_num_threads(n)
+
 
 # One JIT policy for the package (numba-stats' habit): cached to disk so a second
 # process does not recompile, numpy error model (division by zero gives inf/nan
@@ -97,6 +132,8 @@ def pjit(fn):
 
     @functools.wraps(fn)
     def locked(*args):
+        if not _LAYER_CHOSEN:
+            use_threading_layer()  # before numba compiles or loads it: that starts its pool
         with PARALLEL_LOCK:
             return disp(*args)
 

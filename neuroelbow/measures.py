@@ -9,7 +9,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import signal
+
+# scipy.signal (~1 s to import) is imported in the functions that use it, so that
+# importing the package or its command line does not pay for it
 
 __all__ = ["mean_sd", "lowpass_speed", "cv_pct", "segment_stats", "CV_METHODS", "peaks_per_s", "sparc", "ldlj",
            "spectrum", "band_powers_pct", "peak_frequency", "acceleration", "reversal_fraction",
@@ -49,6 +51,8 @@ def segment_stats(x: np.ndarray, fs_hz: float, segment_s: float | None = None):
     (scipy.signal.detrend, type "linear"), its mean before (Moritz et al. 2005:
     linearly detrended 1-s segments).  A CV is then 100 mean(sd / (mean - baseline))
     over the segments."""
+    from scipy import signal
+
     x = np.asarray(x, float)
     if segment_s is None:
         return x.std(axis=-1)[..., None], x.mean(axis=-1)[..., None]
@@ -64,6 +68,8 @@ def segment_stats(x: np.ndarray, fs_hz: float, segment_s: float | None = None):
 def lowpass_speed(speed: np.ndarray, fs_hz: float, cutoff_hz: float = 20.0, order: int = 2) -> np.ndarray:
     """Zero-phase Butterworth low-pass (2nd order, 20 Hz by default: Celik & O'Malley 2014).
     Applied forward and backward (sosfiltfilt), so the phase is zero."""
+    from scipy import signal
+
     sos = signal.butter(order, cutoff_hz, fs=fs_hz, output="sos")
     return signal.sosfiltfilt(sos, np.asarray(speed, float), axis=-1)
 
@@ -92,6 +98,8 @@ def peaks_per_s(speed: np.ndarray, fs_hz: float, prominence: float | None = None
     """Peaks of speed per second (Doeringer & Hogan's submovement count).
     prominence: minimal peak prominence in the speed's units (None: every local
     maximum); movement.trial_measures uses PEAK_PROMINENCE_FRAC x the target speed."""
+    from scipy import signal
+
     x = np.asarray(speed, float)
     pk, _ = signal.find_peaks(x, prominence=prominence)
     return float(pk.size / (x.size / fs_hz))
@@ -160,6 +168,8 @@ def spectrum(x: np.ndarray, fs_hz: float):
     (units of x squared per Hz) over its whole length, as SPECTRUM_WINDOW /
     SPECTRUM_DETREND say; sum(psd) (f[1] - f[0]) is x's variance (population) to
     rounding.  The resolution is f[1] - f[0] = fs_hz / n."""
+    from scipy import signal
+
     x = np.asarray(x, float)
     n = x.shape[-1]
     if n < 4:

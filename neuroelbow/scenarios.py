@@ -439,7 +439,7 @@ class _Result:
         return write_json_atomic(path, self.run, name=name)
 
     def _record(self, path, *, scenario, trial, detail, spawn, plan=None, info=None, mvc=None):
-        from viz.record import write_recording  # the viewer layer sits above the core
+        from .viz.record import write_recording  # the viewer layer sits above the core
 
         if self.raw is None:
             raise ValueError("this result kept no time series to record (run it with detail_trial / record)")

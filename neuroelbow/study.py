@@ -557,7 +557,7 @@ def run_chunk(study: dict, trials: list, references: dict | None = None, numba_t
     import numba
 
     if numba_threads:
-        numba.set_num_threads(max(1, min(int(numba_threads), numba.config.NUMBA_NUM_THREADS)))
+        K.set_num_threads(max(1, min(int(numba_threads), numba.config.NUMBA_NUM_THREADS)))
     t0 = time.perf_counter()
     conds = study["conditions"]
     cis = [c for c, _ in trials]

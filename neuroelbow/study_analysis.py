@@ -77,11 +77,12 @@ def condition_analysis(study: dict, ci: int, numba_threads: int | None = None) -
     a Dask worker)."""
     import numba
 
+    from . import kernels as K
     from . import study as S
     from .movement import run_flexion
 
     if numba_threads:
-        numba.set_num_threads(max(1, min(int(numba_threads), numba.config.NUMBA_NUM_THREADS)))
+        K.set_num_threads(max(1, min(int(numba_threads), numba.config.NUMBA_NUM_THREADS)))
     c = study["conditions"][ci]
     s = study["settings"]
     model = S._condition_model(study, c)

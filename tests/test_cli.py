@@ -126,7 +126,7 @@ def test_rrd_flags_write_verified_recordings(tmp_path):
     """--rrd on isometric, flex and sweep writes a recording that rerun's own verifier accepts."""
     import shutil
 
-    from viz.record import rerun_executable
+    from neuroelbow.viz.record import rerun_executable
 
     runs = {
         "iso.rrd": ["isometric", "--excitation", "10", "--trials", "2", "--duration", "0.5", "--discard", "0.1",

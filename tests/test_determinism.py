@@ -1,9 +1,9 @@
 """Same seed, same output; different seeds differ; batched = one at a time, bit for bit."""
 
-import numba
 import numpy as np
 
 from neuroelbow import engine
+from neuroelbow import kernels as K
 
 
 def _run(params, plant, seed, trials, e=15.0, nsteps=800):
@@ -22,12 +22,12 @@ def test_same_seed_identical_different_seed_differs(params, plant):
 
 def test_batched_equals_one_at_a_time_at_any_thread_count(params, plant):
     batched = _run(params, plant, 5, np.arange(6))
-    old = numba.get_num_threads()
+    old = K.get_num_threads()
     try:
-        numba.set_num_threads(1)
+        K.set_num_threads(1)
         singles = np.concatenate([_run(params, plant, 5, [j]) for j in range(6)])
         shuffled = _run(params, plant, 5, [4, 2, 0, 5, 1, 3])
     finally:
-        numba.set_num_threads(old)
+        K.set_num_threads(old)
     np.testing.assert_array_equal(batched, singles)
     np.testing.assert_array_equal(batched[[4, 2, 0, 5, 1, 3]], shuffled)

@@ -1,6 +1,6 @@
 """The scripts in examples/, run as a user would run them (``--quick``), outside the
 source tree: a new process whose working directory is a temporary one, so they can
-only use the installed neuroelbow and viz.  (examples/ is not installed; it is found
+only use the installed neuroelbow (and its viewers, neuroelbow.viz).  (examples/ is not installed; it is found
 beside this file.)"""
 
 import json

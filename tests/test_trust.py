@@ -75,8 +75,8 @@ def umask022():
 
 
 def test_new_files_follow_the_umask_and_overwrites_keep_their_mode(tmp_path, umask022, model):
-    from viz.plots import plot_fig3
-    from viz.record import write_recording
+    from neuroelbow.viz.plots import plot_fig3
+    from neuroelbow.viz.record import write_recording
 
     iso = ne.isometric(model, excitation=[5.0], detail_trial=0, **QUICK_ISO)
     paths = {"json": tmp_path / "r.json", "png": tmp_path / "r.png", "rrd": tmp_path / "r.rrd"}
@@ -100,7 +100,7 @@ def test_new_files_follow_the_umask_and_overwrites_keep_their_mode(tmp_path, uma
 
 # --- 5: SIGTERM like Ctrl-C (the sweep's case: test_reproducibility) ------------------------------
 def test_interrupted_recording_leaves_no_temporary_file(tmp_path, model, monkeypatch):
-    import viz.record as record
+    import neuroelbow.viz.record as record
 
     iso = ne.isometric(model, excitation=[5.0], detail_trial=0, **QUICK_ISO)
     target = tmp_path / "r.rrd"

@@ -261,14 +261,14 @@ def test_flexion_bit_identical_across_threads_and_chunks(params, plant):
     mv, _, _ = movement.build_inputs(params, plant, SHORT, Field("load", 1.0))
     keys = engine.trial_keys(3, engine.STREAM_FLEX, np.arange(5), 2, params.pool.n_units)
     nsteps = 2000
-    old = numba.get_num_threads()
+    old = K.get_num_threads()
     try:
         runs = {}
         for threads, chunk in ((2, 1000), (1, 137), (2, 1)):
-            numba.set_num_threads(threads)
+            K.set_num_threads(threads)
             runs[threads, chunk] = engine.run(params, plant, keys, nsteps, movement=mv, chunk_steps=chunk).hist
     finally:
-        numba.set_num_threads(old)
+        K.set_num_threads(old)
     ref = runs[2, 1000]
     assert not np.array_equal(ref[0], ref[1])  # the trials differ: the comparison is not trivial
     for k, h in runs.items():

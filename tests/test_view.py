@@ -21,7 +21,7 @@ from urllib.parse import parse_qs, unquote, urlparse
 import pytest
 
 from conftest import one_error_line, proc_tree
-from viz import display, record
+from neuroelbow.viz import display, record
 
 ENV = {k: v for k, v in os.environ.items() if k not in display.DISPLAY_VARS}
 ENV["RERUN_ANALYTICS"] = "false"
@@ -51,7 +51,7 @@ def test_display_available():
     assert display.display_available({"WAYLAND_DISPLAY": "wayland-0"}, "linux")
     assert record.display_available is display.display_available
     # cheap: no rerun behind it (the CLI asks it before any run)
-    code = ("import sys, viz.display, neuroelbow.cli; "
+    code = ("import sys, neuroelbow.viz.display, neuroelbow.cli; "
             "sys.exit(any(m == 'rerun' or m.startswith(('rerun.', 'rerun_')) for m in sys.modules))")
     assert subprocess.run([sys.executable, "-c", code], env=ENV, timeout=120).returncode == 0
 

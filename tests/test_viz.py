@@ -1,4 +1,4 @@
-"""The rerun recording layer (viz/record.py): recordings read back with rerun's own tools.
+"""The rerun recording layer (viz/record.py, installed as neuroelbow.viz.record): recordings read back with rerun's own tools.
 
 Every check reads the .rrd through rerun-sdk (``rerun rrd verify`` and
 ``rerun.chunk.RrdReader``), never by grepping bytes.
@@ -20,7 +20,7 @@ from neuroelbow.movement import FlexionPlan, inverse_table
 
 from rerun.chunk import RrdReader
 
-from viz import record
+from neuroelbow.viz import record
 
 ENV = dict(os.environ, RERUN_ANALYTICS="false")
 

@@ -1,24 +1,24 @@
-"""Figures (matplotlib, headless Agg backend)."""
+"""Figures (matplotlib), written as PNG.
+
+Each figure is a :class:`matplotlib.figure.Figure` of its own, saved with its own
+``savefig`` (PNG through the Agg renderer): no pyplot, no backend chosen.  Importing
+this module leaves matplotlib's backend as it was (a notebook's inline backend, a
+GUI backend, or MPLBACKEND), and no figure is left open in pyplot's registry.
+"""
 
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from neuroelbow.io import atomic_output  # noqa: E402
-from neuroelbow.isometric import MORITZ_2005_CV  # noqa: E402
+from neuroelbow.io import atomic_output
+from neuroelbow.isometric import MORITZ_2005_CV
 
 
 def _save_atomic(fig, path, name="--plot"):
     """Save as PNG through neuroelbow.io.atomic_output (the one atomic writer)."""
-    try:
-        with atomic_output(path, name) as tmp:
-            fig.savefig(tmp, dpi=130, format="png")
-    finally:
-        plt.close(fig)
+    with atomic_output(path, name) as tmp:
+        fig.savefig(tmp, dpi=130, format="png")
 
 
 def _err(values):
@@ -76,7 +76,8 @@ def plot_fig3(result: dict, path, baseline: str = "total") -> None:
     resting baseline, as a dynamometer zeroed at rest reads it)."""
     key = _cv_key(result, baseline)
     mvc = result["mvc_force_n"]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4.2))
+    fig = Figure(figsize=(10, 4.2))
+    a, b = fig.subplots(1, 2)
     _fig3_axes(a, b, result["levels"], mvc, key, f"model ({_cv_label(result, baseline)})")
     _fig3_finish(fig, a, b, f"Isometric force variability: {result['trials']} trials x {result['duration_s']:g} s, "
                  f"last {result['duration_s'] - result['discard_s']:g} s used; MVC = {mvc:.0f} N", path)
@@ -85,7 +86,8 @@ def plot_fig3(result: dict, path, baseline: str = "total") -> None:
 def plot_fig3_compare(runs: dict, path, baseline: str = "total") -> None:
     """Fig. 3 for several parameter sets in one figure (runs: name -> isometric
     result dict), Moritz et al. 2005 overlaid; baseline as in plot_fig3."""
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4.4))
+    fig = Figure(figsize=(10, 4.4))
+    a, b = fig.subplots(1, 2)
     styles = ("o-", "^-", "v-", "D-", "x-")
     first = next(iter(runs.values()))
     for i, (name, r) in enumerate(runs.items()):
@@ -98,7 +100,8 @@ def plot_fig3_compare(runs: dict, path, baseline: str = "total") -> None:
 
 def plot_sweep(result: dict, path) -> None:
     """CV of speed against resistive torque, one line per target speed, error bars = SD across trials."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    fig = Figure(figsize=(6.4, 4.4))
+    ax = fig.subplots()
     for s in result["speeds_deg_s"]:
         cs = [c for c in result["conditions"] if c["speed_deg_s"] == s]
         ax.errorbar([c["resistance_nm"] for c in cs],
@@ -131,7 +134,8 @@ def plot_spectra(result: dict, path) -> None:
     conds = [(n, r["spectra"]) for n, r in conds if r.get("spectra")]
     if not conds:
         raise ValueError("this result holds no spectra (written before they existed)")
-    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.4))
+    fig = Figure(figsize=(11, 4.4))
+    a, b = fig.subplots(1, 2)
     for i, (name, sp) in enumerate(conds):
         f = np.asarray(sp["frequency_hz"])
         sel = (f > 0) & (f <= 20.0)

@@ -54,16 +54,37 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
-# rerun's Rust core logs its own failures (a file writer that died on a full disk)
-# as lines of its own; write_recording turns them into one error naming the file, so
-# they are off unless the user asks for them with RUST_LOG
-os.environ.setdefault("RUST_LOG", "off")
-import rerun as rr  # noqa: E402
-import rerun.blueprint as rrb  # noqa: E402
-
 from neuroelbow import kernels as K
 from neuroelbow.io import OutputError, atomic_output
 from neuroelbow.measures import lowpass_speed
+
+from .display import display_available  # no rerun import: the CLI asks it at parse time
+
+rr = rrb = None  # rerun and rerun.blueprint: imported on first use, by _rerun()
+
+
+def _rerun():
+    """Import rerun (~0.7 s) where it is first needed, not when this module is.
+
+    rerun's Rust core logs its own failures (a file writer that died on a full disk) as
+    lines of its own; write_recording turns them into one error naming the file, so they
+    are off unless the user asks for them with RUST_LOG.  The core reads RUST_LOG once,
+    when rerun is imported: it is set to "off" for that import only (when the user has
+    not set it), and the environment is then as it was -- the processes this one starts
+    do not inherit it.  Imported before (by the user), rerun keeps the user's setting."""
+    global rr, rrb
+    if rr is None:
+        unset = "RUST_LOG" not in os.environ
+        if unset:
+            os.environ["RUST_LOG"] = "off"
+        try:
+            import rerun
+            import rerun.blueprint
+        finally:
+            if unset:
+                os.environ.pop("RUST_LOG", None)
+        rr, rrb = rerun, rerun.blueprint
+    return rr
 
 __all__ = ["write_recording", "open_recording", "rerun_executable", "body_poses", "site_position",
            "muscle_attachments", "RecordingNotFoundError", "APPLICATION_ID", "TIMELINE",
@@ -530,6 +551,7 @@ def write_recording(path, *, scenario: str, res, trial: int, plant, mvc_force_n:
         raise ValueError("give a path to write, or spawn=True")
     if not (math.isfinite(mvc_force_n) and mvc_force_n > 0):
         raise ValueError(f"mvc_force_n={mvc_force_n!r} N must be a positive number")
+    _rerun()
     dt = float(res.dt)
     ch = lambda name: hist[trial, K.CHANNELS.index(name)]  # noqa: E731
     model = plant.model
@@ -674,6 +696,7 @@ def _verify_written(tmp: Path, out: Path) -> None:
     renamed into place, so a broken recording becomes an error naming the path."""
     import warnings
 
+    _rerun()
     from rerun.chunk import RrdReader
 
     try:
@@ -693,8 +716,6 @@ def _verify_written(tmp: Path, out: Path) -> None:
 LOOPBACK = "127.0.0.1"
 SPAWN_PORT = 9876  # rerun's default viewer port; --spawn reuses a viewer already listening there
 VIEWER_START_S = 30.0  # how long a viewer (or the web viewer's server) may take to listen
-
-from viz.display import display_available  # noqa: E402  (no rerun import: the CLI asks it at parse time)
 
 NO_DISPLAY = ("no display for rerun's viewer (neither DISPLAY nor WAYLAND_DISPLAY is set); "
               "serve a recording to a browser instead: neuroelbow view --web FILE.rrd")
@@ -895,6 +916,7 @@ def _check_recording(path, *, stores: bool = False):
     store ids)); else RecordingNotFoundError naming it."""
     import warnings
 
+    _rerun()
     from rerun.chunk import RrdReader
 
     p = Path(path)
@@ -922,6 +944,7 @@ def _push_recording(p: Path, store, url: str) -> dict:
     stores (its recording and blueprint), no extra empty recording."""
     import threading
 
+    _rerun()
     state = {"error": None}
 
     def push():

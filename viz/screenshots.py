@@ -1,8 +1,8 @@
 """Remake the viewer screenshots in docs/ (docs/viewer_flex.png, docs/viewer_isometric.png).
 
-    python -m viz.screenshots [--out docs] [--min-wait 30] [--max-wait 300]
+    python -m neuroelbow.viz.screenshots [--out docs] [--min-wait 30] [--max-wait 300]
 
-Each screenshot: write a recording with :func:`viz.record.write_recording`, serve it
+Each screenshot: write a recording with :func:`neuroelbow.viz.record.write_recording`, serve it
 with rerun-sdk's own viewer (``rerun --serve-web --web-viewer FILE.rrd`` on free
 loopback ports), open the web viewer in headless Chromium (software WebGL:
 SwiftShader) through playwright-core, wait until the page has settled (at least
@@ -95,7 +95,7 @@ def screenshot(rrd: Path, png: Path, *, min_wait_s: float = 30.0, max_wait_s: fl
     are identical or max_wait_s.  at_fraction: then put the viewer's time cursor at
     this fraction of the recording's time range (a click on the time panel's scrubber)
     and let it settle again."""
-    from viz.record import rerun_executable
+    from .record import rerun_executable
 
     pw_dir = ensure_playwright()
     grpc_port, web_port = _free_port(), _free_port()
@@ -196,7 +196,7 @@ def make_isometric_recording(path: Path) -> Path:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m viz.screenshots", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m neuroelbow.viz.screenshots", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(HERE.parent / "docs"), help="output directory (default docs/)")
     ap.add_argument("--min-wait", type=float, default=30.0, help="first screenshot after this many s (default 30)")
     ap.add_argument("--max-wait", type=float, default=300.0, help="give up waiting for a settled page after this")
