@@ -21,6 +21,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import sys
+import types
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -97,3 +98,18 @@ def __getattr__(name: str):
 
 def __dir__():
     return sorted(set(globals()) | set(__all__))
+
+
+class _Package(types.ModuleType):
+    """This package's module type: a name of the API that is also a submodule's name
+    (``ne.isometric``, the function of neuroelbow.scenarios, and the module
+    neuroelbow.isometric) stays the API's when the submodule is imported, which would
+    otherwise bind the module to it.  (The submodule is sys.modules["neuroelbow.X"].)"""
+
+    def __setattr__(self, name, value):
+        if name in _EXPORTS and isinstance(value, types.ModuleType) and value.__name__ == f"{__name__}.{name}":
+            return
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

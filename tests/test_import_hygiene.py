@@ -73,11 +73,14 @@ def test_import_neuroelbow_loads_no_heavy_library(tmp_path):
             "build_parser(lazy=True).parse_args(['params']); "
             f"print(json.dumps(sorted({{m.split('.')[0] for m in sys.modules}} & set({heavy!r}))))")
     assert run_py(code, cwd=tmp_path) == []
-    # the names stay where they were: ne.X and `from neuroelbow import X`, for all of __all__
-    code = ("import json, neuroelbow as ne; from neuroelbow import Model, isometric, FIELDS; "
+    # the names stay where they were: ne.X and `from neuroelbow import X`, for all of __all__;
+    # ne.isometric is the API's function, also once the module neuroelbow.isometric is imported
+    code = ("import json, neuroelbow as ne; import neuroelbow.isometric, neuroelbow.scenarios as s; "
+            "from neuroelbow import Model, isometric, FIELDS; "
             "print(json.dumps([n for n in ne.__all__ if getattr(ne, n, None) is None] "
-            "+ [Model is ne.Model, isometric is ne.isometric, sorted(FIELDS) == sorted(ne.FIELDS)]))")
-    assert run_py(code, cwd=tmp_path) == [True, True, True]
+            "+ [Model is ne.Model is s.Model, isometric is ne.isometric is s.isometric, FIELDS is ne.FIELDS, "
+            "ne.engine.__name__]))")
+    assert run_py(code, cwd=tmp_path) == [True, True, True, "neuroelbow.engine"]
 
 
 FIRST_RUN = r"""
