@@ -352,14 +352,15 @@ sys.meta_path.insert(0, _Interrupt())
 def test_ctrl_c_during_the_start_up_imports_is_one_line(how, tmp_path):
     """The package's imports take seconds (numba, MuJoCo, SciPy); Ctrl-C meanwhile printed
     a KeyboardInterrupt traceback.  The signal is sent by an import hook
-    (sitecustomize) the moment MuJoCo's import starts: deterministic, whatever the load."""
+    (sitecustomize) the moment MuJoCo's import starts: deterministic, whatever the load.
+    (`flex --help` imports it: the fields' names come from neuroelbow.movement.)"""
     (tmp_path / "sitecustomize.py").write_text(INTERRUPT_AT_IMPORT)
     env = dict(ENV, PYTHONPATH=os.pathsep.join([str(tmp_path), *filter(None, [ENV.get("PYTHONPATH")])]))
     if how == "module":
-        cmd = [*CLI, "params", "--list"]
+        cmd = [*CLI, "flex", "--help"]
     else:  # what pip's console script runs
         cmd = [sys.executable, "-c", "import sys; sys.argv[0] = 'neuroelbow'; from neuroelbow.cli import main; "
-               "sys.exit(main())", "params", "--list"]
+               "sys.exit(main())", "flex", "--help"]
     p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=STUDY_TIMEOUT_S)
     assert p.returncode == 130, (p.returncode, p.stderr)
     assert p.stderr.strip() == "neuroelbow: interrupted", p.stderr
@@ -367,10 +368,10 @@ def test_ctrl_c_during_the_start_up_imports_is_one_line(how, tmp_path):
 
 def test_ctrl_c_while_a_program_imports_the_package_is_still_its_keyboardinterrupt(tmp_path):
     """Only the command turns it into one line: a program importing neuroelbow gets its
-    KeyboardInterrupt as from any import."""
+    KeyboardInterrupt as from any import (MuJoCo's, when ne.Model is first used)."""
     (tmp_path / "sitecustomize.py").write_text(INTERRUPT_AT_IMPORT)
     env = dict(ENV, PYTHONPATH=os.pathsep.join([str(tmp_path), *filter(None, [ENV.get("PYTHONPATH")])]))
-    p = subprocess.run([sys.executable, "-c", "import neuroelbow\nprint('imported')"], env=env,
+    p = subprocess.run([sys.executable, "-c", "import neuroelbow as ne\nne.Model\nprint('imported')"], env=env,
                        capture_output=True, text=True, timeout=STUDY_TIMEOUT_S)
     assert "imported" not in p.stdout and "KeyboardInterrupt" in p.stderr, (p.stdout, p.stderr)
 

@@ -1,4 +1,4 @@
-"""The rerun recording layer (viz/record.py, installed as neuroelbow.viz.record): recordings read back with rerun's own tools.
+"""The rerun recording layer (viz/record.py, neuroelbow.viz.record): recordings read back with rerun's own tools.
 
 Every check reads the .rrd through rerun-sdk (``rerun rrd verify`` and
 ``rerun.chunk.RrdReader``), never by grepping bytes.
