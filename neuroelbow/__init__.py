@@ -19,10 +19,9 @@ and ``neuroelbow --help`` load neither numba, MuJoCo nor SciPy.
 from __future__ import annotations
 
 import importlib
-import importlib.util
+import os
 import sys
 import types
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 __version__ = "0.2.0"
@@ -60,11 +59,15 @@ def _source_checkout_viz() -> None:
     an editable install's finder does: neuroelbow.viz is viz/__init__.py (a docstring,
     no imports), its submodules are found in viz/.  Installed (no pyproject.toml beside
     the package, neuroelbow/viz present) nothing happens."""
-    here = Path(__file__).resolve().parent
-    init = here.parent / "viz" / "__init__.py"
-    if (here.parent / "pyproject.toml").is_file() and init.is_file() and not (here / "viz").exists():
+    here = os.path.dirname(os.path.realpath(__file__))
+    root = os.path.dirname(here)
+    init = os.path.join(root, "viz", "__init__.py")
+    if (os.path.isfile(os.path.join(root, "pyproject.toml")) and os.path.isfile(init)
+            and not os.path.exists(os.path.join(here, "viz"))):
+        import importlib.util
+
         spec = importlib.util.spec_from_file_location(f"{__name__}.viz", init,
-                                                      submodule_search_locations=[str(init.parent)])
+                                                      submodule_search_locations=[os.path.dirname(init)])
         module = importlib.util.module_from_spec(spec)
         sys.modules[spec.name] = module
         spec.loader.exec_module(module)
