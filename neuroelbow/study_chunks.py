@@ -116,7 +116,7 @@ def run_chunk(study: dict, trials: list, references: dict | None = None, numba_t
     import numba
 
     if numba_threads:
-        numba.set_num_threads(max(1, min(int(numba_threads), numba.config.NUMBA_NUM_THREADS)))
+        K.set_num_threads(max(1, min(int(numba_threads), numba.config.NUMBA_NUM_THREADS)))
     t0 = time.perf_counter()
     conds = study["conditions"]
     cis = [c for c, _ in trials]
@@ -148,7 +148,7 @@ def run_chunk(study: dict, trials: list, references: dict | None = None, numba_t
     recs = {tuple(trials[t]): hist[t, :, :nsteps[t]].copy() for t in det}
     disp = K.simulate.dispatcher
     stats = {"trials": T, "trial_steps": int(sum(nsteps)), "wall_s": time.perf_counter() - t0,
-             "pid": os.getpid(), "numba_threads": numba.get_num_threads(),
+             "pid": os.getpid(), "numba_threads": K.get_num_threads(),
              "simulate_cache_misses": int(sum(disp.stats.cache_misses.values()))}
     r = {"columns": cols, "recordings": recs, "stats": stats, "window_sums": sums}
     if windows:
