@@ -9,7 +9,8 @@ import pytest
 # and those of any lower layer, never a higher one
 LAYERS = [
     # applications: the package facade, the command line, the benchmark, the screenshots
-    {"neuroelbow", "neuroelbow.cli", "neuroelbow.bench", "neuroelbow.viz.screenshots"},
+    {"neuroelbow", "neuroelbow.cli", "neuroelbow.viz.screenshots"},
+    {"neuroelbow.commands", "neuroelbow.bench"},
     # the viewer layer: recordings, figures (rerun, matplotlib), above the whole core
     {"neuroelbow.viz", "neuroelbow.viz.record", "neuroelbow.viz.plots", "neuroelbow.viz.display"},
     # replay re-runs the scenarios; the scenarios' sweep runs as a study
