@@ -1,9 +1,10 @@
 """Every bad input a user can type: one line naming the value and what is allowed,
-exit status 2, no traceback.  The same cases make the README's "Errors" table:
-`python tests/test_errors.py` rewrites it; test_readme_table_is_current checks it."""
+exit status 2, no traceback.  The same cases (CASES, in the files _workdir makes) make
+the documentation's error catalogue: docsgen/hooks.py runs them through
+`neuroelbow.cli.main` in the build's process; test_catalogue_shows_what_the_command_prints
+checks that it shows what the command prints."""
 
 import os
-import re
 import subprocess
 import sys
 from pathlib import Path
@@ -11,7 +12,6 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-START, END = "<!-- errors-table-start -->", "<!-- errors-table-end -->"
 
 FILES = {
     "bad.toml": "[muscle\ntau_act_s = 0.05\n",
@@ -223,34 +223,22 @@ def test_every_bad_input_is_one_clear_line_with_exit_2(outcomes):
     assert not bad, "\n".join(map(repr, bad))
 
 
-def table(outcomes) -> str:
-    rows = ["| command | message (stderr, exit status 2) |", "|---|---|"]
-    for args, _, _, p in outcomes:
-        cmd = "neuroelbow " + " ".join(a if a and " " not in a else repr(a) for a in args)
-        msg = p.stderr.strip().splitlines()[-1].removeprefix("neuroelbow: error: ")
-        # the machine's free memory varies from run to run; the table shows its place
-        msg = re.sub(r"more than the [0-9.]+ [kMGTPE]?B available", "more than the N GB available", msg)
-        rows.append(f"| `{cmd}` | {msg.replace('|', '/')} |")
-    return "\n".join(rows)
+def _docsgen():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("docsgen_hooks", ROOT / "docsgen" / "hooks.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
-def test_readme_table_is_current(outcomes):
-    text = (ROOT / "README.md").read_text()
-    block = text.split(START)[1].split(END)[0].strip()
-    assert block == table(outcomes), "README errors table is stale: run `python tests/test_errors.py`"
-
-
-if __name__ == "__main__":  # regenerate the README table
-    import tempfile
-
-    with tempfile.TemporaryDirectory() as d:
-        cwd = _workdir(Path(d))
-        res = run_all(cwd)
-    readme = ROOT / "README.md"
-    text = readme.read_text()
-    new = f"{START}\n{table(res)}\n{END}"
-    text = re.sub(re.escape(START) + ".*?" + re.escape(END), new, text, flags=re.S) if START in text \
-        else text + f"\n## Errors\n\nEvery bad input ends in one line and exit status 2 (`tests/test_errors.py` " \
-                    f"runs them all and keeps this table current):\n\n{new}\n"
-    readme.write_text(text)
-    print(f"wrote {len(res)} rows into {readme}")
+def test_catalogue_shows_what_the_command_prints(outcomes):
+    """The documentation's catalogue runs the cases in-process (cli.main); each of its rows
+    must be the command's own: exit status 2 and the line the `neuroelbow` process printed."""
+    hooks = _docsgen()
+    mod = sys.modules[__name__]
+    rows = hooks.cli_error_rows(mod)
+    assert len(rows) == len(outcomes)
+    for (cmd, code, msg), (args, _, _, p) in zip(rows, outcomes):
+        assert cmd == hooks.command_line(args)
+        assert (code, msg) == (p.returncode, hooks.message(p.stderr)), cmd
