@@ -1,4 +1,4 @@
-"""Does the feed-forward move the arm by itself?  The README's tracking table.
+"""Does the feed-forward move the arm by itself?  The tracking table of docs/results/slow-flexion.md.
 
 Feedback off and no discharge noise (pool.isi_cv = 0): only the feed-forward moves the
 arm.  For each field and speed, one trial of 50 -> 120 deg (--start, --amplitude) against 0, 1, 2, 4 and 8 N m

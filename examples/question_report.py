@@ -7,10 +7,11 @@
 Reads DIR/conditions.parquet (one row per condition: the per-trial measures' means
 and SDs, the speed variance split, and the per-condition attribution, impedance and
 damping decomposition) and DIR/analysis.json (the conditions' mean spectra), and
-writes DIR/tables.md (the README's tables), DIR/question_cv_sd.png (CV and SD of
+writes DIR/tables.md (the tables of docs/results/question.md, which includes a copy of it
+as docs/results/data/question_tables.md), DIR/question_cv_sd.png (CV and SD of
 speed against speed, one line per parameter set and field) and
 DIR/question_spectra.png (the mean speed spectra, 8-12 Hz shaded).  --figures DIR2
-writes the two figures there instead (the README's copies live in docs/); --out DIR2
+writes the two figures there instead (the documentation's copies live in docs/); --out DIR2
 writes the tables (and figures) there.  --quick first runs a small version of the study
 (its 20 deg/s conditions, 2 trials each) into --out and reports on that.
 """

@@ -1,11 +1,11 @@
-"""Does motor-unit noise explain slow-movement variability?  The README's sweep.
+"""Does motor-unit noise explain slow-movement variability?  The previous release's sweep.
 
 Slow flexion 50 -> 120 deg (every speed keeps its 3 s window at constant speed) at
 2, 5, 10 and 20 deg/s against 0, 1, 2, 4 and 8 N m of a `load` (a constant torque) and
 0, 1, 2, 4 and 8 N m s/rad of a `viscous` field, with the variance attribution and the
 joint-impedance probe; then the two mechanisms that could make resistance lower the
 variability, one at a time, against the load.  Writes the JSON of every sweep and
-`tables.md` (the README's tables) to --out.
+`tables.md` (the tables of the mechanisms in docs/results/slow-flexion.md) to --out.
 
     python examples/slow_flexion_question.py --out question        # 20 trials: 8-15 min on 2 cores
     python examples/slow_flexion_question.py --quick --out q        # a smoke test
