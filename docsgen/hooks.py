@@ -44,7 +44,7 @@ def _usage(parser: argparse.ArgumentParser) -> str:
     return fmt.format_help().strip()
 
 
-def _subcommands(parser: argparse.ArgumentParser):
+def subcommands(parser: argparse.ArgumentParser):
     """(name, help, subparser) of every subcommand, in the parser's order."""
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
@@ -84,7 +84,7 @@ def cli_markdown(parser: argparse.ArgumentParser | None = None) -> str:
         from neuroelbow.cli import build_parser
 
         parser = build_parser()
-    subs = list(_subcommands(parser))
+    subs = list(subcommands(parser))
     out = ["# Command-line reference", "",
            "Generated from the argument parser (`neuroelbow.cli.build_parser()`) every time this site is "
            "built, so it lists exactly what the installed command accepts. A bad value gets one line "

@@ -93,7 +93,7 @@ def test_cli_reference_covers_every_subcommand_and_option():
     h = hooks()
     parser = build_parser()
     page = h.cli_markdown(parser)
-    subs = list(h._subcommands(parser))
+    subs = list(h.subcommands(parser))
     assert [n for n, _, _ in subs] == list(next(a for a in parser._actions
                                                 if isinstance(a, argparse._SubParsersAction)).choices)
     for name, _, sp in subs:
@@ -134,7 +134,7 @@ def test_guide_synopsis_names_only_real_options():
 
     h = hooks()
     real = {"--help", "--version"}
-    for _, _, sp in h._subcommands(build_parser()):
+    for _, _, sp in h.subcommands(build_parser()):
         real |= {s for a in sp._actions for s in a.option_strings}
     text = (DOCS / "guide" / "command-line.md").read_text()
     synopsis = text.split("```text\n", 1)[1].split("```", 1)[0]
