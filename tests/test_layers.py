@@ -12,7 +12,9 @@ LAYERS = [
     {"neuroelbow", "neuroelbow.cli", "neuroelbow.viz.screenshots"},
     {"neuroelbow.commands", "neuroelbow.bench"},
     # the viewer layer: recordings, figures (rerun, matplotlib), above the whole core
-    {"neuroelbow.viz", "neuroelbow.viz.record", "neuroelbow.viz.plots", "neuroelbow.viz.display"},
+    {"neuroelbow.viz", "neuroelbow.viz.record", "neuroelbow.viz.plots"},
+    {"neuroelbow.viz.viewer", "neuroelbow.viz.kinematics"},
+    {"neuroelbow.viz.display"},
     # replay re-runs the scenarios; the scenarios' sweep runs as a study
     {"neuroelbow.replayer"},
     {"neuroelbow.scenarios"},
