@@ -35,7 +35,9 @@ LAYERS = [
     {"neuroelbow.engine", "neuroelbow.impedance"},
     {"neuroelbow.plant"},
     {"neuroelbow.kernels"},
-    {"neuroelbow.pool", "neuroelbow.paramsets"},
+    {"neuroelbow.muscle_kernels"},
+    {"neuroelbow.kernel_inputs"},
+    {"neuroelbow.pool", "neuroelbow.paramsets", "neuroelbow.jit"},
     # leaves: parameters, plain measures, files, terminal tables, progress, the version
     {"neuroelbow.registry"},
     {"neuroelbow.params", "neuroelbow.measures", "neuroelbow.io", "neuroelbow.report", "neuroelbow.progress",
