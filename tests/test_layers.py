@@ -151,3 +151,16 @@ def test_recording_without_the_viewer_installed_is_one_clear_error(monkeypatch):
     monkeypatch.setattr(importlib.metadata, "entry_points", lambda group=None: [])
     with pytest.raises(RuntimeError, match="no recording writer is installed"):
         results.recording_writer()
+
+
+def test_no_source_file_over_600_lines():
+    """Modules stay cut along their seams: no source file of the package (the viewer
+    layer included) over 600 lines."""
+    from pathlib import Path
+
+    import neuroelbow
+    import neuroelbow.viz
+
+    files = {*Path(neuroelbow.__file__).parent.glob("*.py"), *Path(neuroelbow.viz.__file__).parent.glob("*.py")}
+    long = {f.name: n for f in files if (n := len(f.read_text().splitlines())) > 600}
+    assert len(files) > 30 and not long, long
