@@ -44,6 +44,7 @@ nav:
       - Command line: reference/cli.md
       - Python API: reference/api.md
       - Error catalogue: reference/errors.md
+      - Measures: reference/measures.md
   - Changelog: changelog.md
 markdown_extensions:
   - attr_list

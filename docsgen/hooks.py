@@ -254,7 +254,23 @@ def errors_markdown() -> str:
     return "\n".join(out)
 
 
-PAGES = {"reference/cli.md": cli_markdown, "reference/api.md": api_markdown, "reference/errors.md": errors_markdown}
+def measures_markdown() -> str:
+    """Every measure a result or a study table holds, from the one registry
+    (neuroelbow.registry) the results and the study tables are made from."""
+    from neuroelbow import registry
+
+    return "\n".join([
+        "# Measures", "",
+        "Generated from `neuroelbow.registry` every time this site is built: the results, the study "
+        "tables and their units (`study.json`'s \"units\", the Parquet schema's metadata) are made "
+        "from the same registry, and `tests/test_registry.py` checks that what the scenarios return is "
+        "exactly what it lists. A per-trial measure is summarised per condition (or level) as its mean "
+        "and, in `X_sd`, its SD across trials.", "",
+        registry.table_markdown(), ""])
+
+
+PAGES = {"reference/cli.md": cli_markdown, "reference/api.md": api_markdown, "reference/errors.md": errors_markdown,
+         "reference/measures.md": measures_markdown}
 
 
 def on_files(files, config):

@@ -1,6 +1,6 @@
 """neuroelbow: a motor-unit-pool, per-unit Hill-muscle elbow simulator on MuJoCo.
 
-The Python API (see README, "Python"):
+The Python API (the user guide's "Python" page, docs/guide/python.md):
 
     import neuroelbow as ne
     model = ne.Model()

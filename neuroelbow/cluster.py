@@ -323,12 +323,32 @@ def start(spec: str):
     return client, cluster, threads
 
 
+# how many times close() tries to stop a local cluster whose close did not finish
+CLOSE_ATTEMPTS = 3
+
+
 def close(client, cluster) -> None:
-    """Close a client and its local cluster (signals held meanwhile)."""
+    """Close a client and its local cluster (signals held meanwhile).  A cluster whose
+    close did not finish (cut short while a signal was handled, or failing inside
+    distributed) is closed again, up to CLOSE_ATTEMPTS times: one left unclosed is
+    closed once more by distributed's own exit hook, which can fail there and print a
+    traceback ("Exception ignored in atexit callback": distributed's sync,
+    UnboundLocalError) after the command's one line."""
     with signals_held():
-        for obj in (client, cluster):
-            if obj is not None:
-                try:
-                    obj.close()
-                except Exception:  # noqa: BLE001  (a cluster already half gone: nothing more to do)
-                    pass
+        if client is not None:
+            try:
+                client.close()
+            except Exception:  # noqa: BLE001  (a client already half gone: nothing more to do)
+                pass
+        for _ in range(CLOSE_ATTEMPTS if cluster is not None else 0):
+            try:
+                cluster.close()
+            except Exception:  # noqa: BLE001  (tried again below, while it is not closed)
+                pass
+            if str(getattr(cluster, "status", "closed")).rsplit(".", 1)[-1] == "closed":
+                break
+        else:
+            if cluster is not None:
+                # still not closed: distributed's exit hook would try once more and fail
+                # loudly; its worker processes end with this one (daemonic children)
+                cluster.shutdown_on_close = False

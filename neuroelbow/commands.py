@@ -394,7 +394,7 @@ def cmd_view(args) -> int:
     if not args.web and not display_available():
         raise UsageError("view: no display for rerun's viewer (neither DISPLAY nor WAYLAND_DISPLAY is set); "
                          f"serve it to a browser instead: neuroelbow view --web {shlex.quote(args.file)}")
-    from .viz.record import open_recording, wait_viewer  # the viewer shipped with the installed rerun-sdk
+    from .viz.viewer import open_recording, wait_viewer  # the viewer shipped with the installed rerun-sdk
 
     proc = open_recording(p, web=args.web, port=args.port)
     if args.web:

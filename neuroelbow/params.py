@@ -245,7 +245,7 @@ class ControllerParams(_Validated):
     * cocontraction_span_pct = 10: the dynamic feed-forward varies the co-contraction
       within +-10 % (movement.cocontraction_schedule): at a fixed level the
       recruitment steps leave the open-loop 2 deg/s plans up to 12 % slow; with the
-      schedule all 60 plans of the README's table track within 3.4 %.
+      schedule all 60 plans of the tracking table (docs/results/slow-flexion.md) track within 3.4 %.
     * feedback delay 60 ms: the long-latency (transcortical) stretch response of the
       elbow flexors arrives at ~50-70 ms; visual feedback would be ~150 ms.
     * kp = 6 N m/rad, kd = 0.5 N m s/rad: of the order of the elbow's reflex stiffness

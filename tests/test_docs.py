@@ -171,3 +171,12 @@ def test_fig3_tables_script_writes_both_tables(tmp_path):
     for name in ("paper", "common-drive"):
         for row in ("%MVC reached", "CV total, window (%)", "CV above rest, segments (%)", "CV total, segments (%)"):
             assert f"| {name}: {row} |" in full, (name, row)
+
+
+def test_measures_page_lists_every_registered_measure():
+    """The generated measures reference is the registry's table: every measure, with its unit."""
+    from neuroelbow import registry
+
+    page = hooks().measures_markdown()
+    for m in registry.MEASURES:
+        assert f"| `{m.name}` | {m.unit} |" in page, m.name

@@ -195,19 +195,23 @@ def run_case(args, cwd):
                           capture_output=True, text=True, timeout=300)
 
 
+class _Outcome:
+    def __init__(self, returncode, stderr):
+        self.returncode, self.stderr = returncode, stderr
+
+
 @pytest.fixture(scope="module")
-def outcomes(tmp_path_factory):
-    cwd = _workdir(tmp_path_factory.mktemp("errors"))
-    return run_all(cwd)
+def workdir(tmp_path_factory):
+    return _workdir(tmp_path_factory.mktemp("errors"))
 
 
-def run_all(cwd):
-    """Every case, two at a time (each is a fresh process; none writes a file)."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(max_workers=2) as ex:
-        procs = list(ex.map(lambda c: run_case(c[0], cwd), CASES))
-    return [(c[0], c[1], len(c) > 2, p) for c, p in zip(CASES, procs)]
+@pytest.fixture(scope="module")
+def outcomes(workdir):
+    """Every case through neuroelbow.cli.main in this process (the documentation's
+    catalogue runs them so too, docsgen.run_cli); test_catalogue_shows_what_the_command_prints
+    checks on a sample of them that a `neuroelbow` process prints the same."""
+    hooks = _docsgen()
+    return [(c[0], c[1], len(c) > 2, _Outcome(*hooks.run_cli(c[0], workdir))) for c in CASES]
 
 
 def test_every_bad_input_is_one_clear_line_with_exit_2(outcomes):
@@ -232,13 +236,27 @@ def _docsgen():
     return mod
 
 
-def test_catalogue_shows_what_the_command_prints(outcomes):
-    """The documentation's catalogue runs the cases in-process (cli.main); each of its rows
-    must be the command's own: exit status 2 and the line the `neuroelbow` process printed."""
+# the cases also run as `neuroelbow` processes: every SAMPLE-th, the first of each
+# subcommand, and every one that shows its error mid-run (a fresh process each, two at
+# a time: ~0.7 s apiece)
+SAMPLE = 8
+
+
+def test_catalogue_shows_what_the_command_prints(outcomes, workdir):
+    """The in-process run (cli.main: this module's cases and the documentation's
+    catalogue) is what a user sees: on a sample of the cases (every subcommand among
+    them), a `neuroelbow` process exits with the same status and prints the same line."""
+    from concurrent.futures import ThreadPoolExecutor
+
     hooks = _docsgen()
-    mod = sys.modules[__name__]
-    rows = hooks.cli_error_rows(mod)
-    assert len(rows) == len(outcomes)
-    for (cmd, code, msg), (args, _, _, p) in zip(rows, outcomes):
-        assert cmd == hooks.command_line(args)
-        assert (code, msg) == (p.returncode, hooks.message(p.stderr)), cmd
+    first = {}
+    for i, c in enumerate(CASES):
+        first.setdefault(c[0][0] if c[0] else "", i)
+    picked = sorted({i for i, c in enumerate(CASES) if i % SAMPLE == 0 or len(c) > 2} | set(first.values()))
+    with ThreadPoolExecutor(max_workers=2) as ex:
+        procs = list(ex.map(lambda i: run_case(CASES[i][0], workdir), picked))
+    for i, p in zip(picked, procs):
+        _, _, _, q = outcomes[i]
+        assert (q.returncode, hooks.message(q.stderr)) == (p.returncode, hooks.message(p.stderr)), \
+            hooks.command_line(CASES[i][0])
+        assert "Traceback" not in p.stderr

@@ -164,3 +164,20 @@ def test_initial_state_is_at_equilibrium(params):
                 lse = 0.312 - lce - 0.170
                 f = kse[m, u] * lse * lse / (q * fmax[m, u])
                 assert abs(K.ce_velocity(f, q, K.force_length(lce, mp), lce, mp)) < 1e-9
+
+
+@pytest.mark.parametrize("module", ["kernels", "muscle_kernels"])
+def test_compiled_modules_record_the_sources_they_bake_in(module):
+    """numba's cache checks only the file that defines a cached function, so a module of
+    compiled code records the SHA-256 of every file whose values it bakes in (its
+    compiled callees, the constants and the JIT policy).  A change in one of those
+    files fails here until the digest is updated, which changes the dependent module
+    and so rebuilds its cache; otherwise a stale cached kernel would run on new code."""
+    import importlib
+
+    from neuroelbow.jit import source_digests
+
+    mod = importlib.import_module(f"neuroelbow.{module}")
+    want = source_digests(*mod.SOURCES_SHA256)
+    assert mod.SOURCES_SHA256 == want, (
+        f"neuroelbow/{module}.py: update SOURCES_SHA256 to {want} (the files it depends on changed)")

@@ -12,7 +12,9 @@ LAYERS = [
     {"neuroelbow", "neuroelbow.cli", "neuroelbow.viz.screenshots"},
     {"neuroelbow.commands", "neuroelbow.bench"},
     # the viewer layer: recordings, figures (rerun, matplotlib), above the whole core
-    {"neuroelbow.viz", "neuroelbow.viz.record", "neuroelbow.viz.plots", "neuroelbow.viz.display"},
+    {"neuroelbow.viz", "neuroelbow.viz.record", "neuroelbow.viz.plots"},
+    {"neuroelbow.viz.viewer", "neuroelbow.viz.kinematics"},
+    {"neuroelbow.viz.display"},
     # replay re-runs the scenarios; the scenarios' sweep runs as a study
     {"neuroelbow.replayer"},
     {"neuroelbow.scenarios"},
@@ -33,7 +35,9 @@ LAYERS = [
     {"neuroelbow.engine", "neuroelbow.impedance"},
     {"neuroelbow.plant"},
     {"neuroelbow.kernels"},
-    {"neuroelbow.pool", "neuroelbow.paramsets"},
+    {"neuroelbow.muscle_kernels"},
+    {"neuroelbow.kernel_inputs"},
+    {"neuroelbow.pool", "neuroelbow.paramsets", "neuroelbow.jit"},
     # leaves: parameters, plain measures, files, terminal tables, progress, the version
     {"neuroelbow.registry"},
     {"neuroelbow.params", "neuroelbow.measures", "neuroelbow.io", "neuroelbow.report", "neuroelbow.progress",
@@ -147,3 +151,16 @@ def test_recording_without_the_viewer_installed_is_one_clear_error(monkeypatch):
     monkeypatch.setattr(importlib.metadata, "entry_points", lambda group=None: [])
     with pytest.raises(RuntimeError, match="no recording writer is installed"):
         results.recording_writer()
+
+
+def test_no_source_file_over_600_lines():
+    """Modules stay cut along their seams: no source file of the package (the viewer
+    layer included) over 600 lines."""
+    from pathlib import Path
+
+    import neuroelbow
+    import neuroelbow.viz
+
+    files = {*Path(neuroelbow.__file__).parent.glob("*.py"), *Path(neuroelbow.viz.__file__).parent.glob("*.py")}
+    long = {f.name: n for f in files if (n := len(f.read_text().splitlines())) > 600}
+    assert len(files) > 30 and not long, long

@@ -21,7 +21,7 @@ from urllib.parse import parse_qs, unquote, urlparse
 import pytest
 
 from conftest import one_error_line, proc_tree
-from neuroelbow.viz import display, record
+from neuroelbow.viz import display, viewer
 
 ENV = {k: v for k, v in os.environ.items() if k not in display.DISPLAY_VARS}
 ENV["RERUN_ANALYTICS"] = "false"
@@ -49,7 +49,7 @@ def test_display_available():
     assert not display.display_available({"DISPLAY": "", "WAYLAND_DISPLAY": ""}, "linux")
     assert display.display_available({"DISPLAY": ":0"}, "linux")
     assert display.display_available({"WAYLAND_DISPLAY": "wayland-0"}, "linux")
-    assert record.display_available is display.display_available
+    assert viewer.display_available is display.display_available
     # cheap: no rerun behind it (the CLI asks it before any run)
     code = ("import sys, neuroelbow.viz.display, neuroelbow.cli; "
             "sys.exit(any(m == 'rerun' or m.startswith(('rerun.', 'rerun_')) for m in sys.modules))")
@@ -83,9 +83,9 @@ def test_spawn_without_display_is_refused_before_the_run(cmd, tmp_path):
 def test_spawn_viewer_without_display_starts_nothing(monkeypatch):
     for v in display.DISPLAY_VARS:
         monkeypatch.delenv(v, raising=False)
-    monkeypatch.setattr(record.subprocess, "Popen", lambda *a, **k: pytest.fail("a process was started"))
-    with pytest.raises(record.ViewerError, match="no display.*view --web"):
-        record._spawn_viewer(None)
+    monkeypatch.setattr(viewer.subprocess, "Popen", lambda *a, **k: pytest.fail("a process was started"))
+    with pytest.raises(viewer.ViewerError, match="no display.*view --web"):
+        viewer._spawn_viewer(None)
 
 
 @pytest.mark.skipif(not LINUX, reason="an X display that is not there: Linux")
@@ -94,22 +94,22 @@ def test_spawn_viewer_binds_loopback_and_fails_fast_on_a_dead_display(monkeypatc
     open its window and quits; _spawn_viewer says why in one line, at once (no hang), and
     leaves nothing running or listening."""
     monkeypatch.setenv("DISPLAY", ":97")
-    port = record._free_port()
-    monkeypatch.setattr(record, "SPAWN_PORT", port)
-    started, real = [], record._start_rerun
+    port = viewer._free_port()
+    monkeypatch.setattr(viewer, "SPAWN_PORT", port)
+    started, real = [], viewer._start_rerun
 
     def start(args, **kw):
         started.append((real(args, **kw), args))
         return started[-1][0]
 
-    monkeypatch.setattr(record, "_start_rerun", start)
+    monkeypatch.setattr(viewer, "_start_rerun", start)
     t0 = time.monotonic()
-    with pytest.raises(record.ViewerError, match="exited at once.*X server"):
-        record._spawn_viewer(None)
+    with pytest.raises(viewer.ViewerError, match="exited at once.*X server"):
+        viewer._spawn_viewer(None)
     assert time.monotonic() - t0 < 20
     (proc, args), = started
     assert [str(a) for a in args[:4]] == ["--bind", "127.0.0.1", "--port", str(port)]
-    assert proc.poll() is not None and not record._listening(port)
+    assert proc.poll() is not None and not viewer._listening(port)
 
 
 @pytest.mark.skipif(not LINUX, reason="reads /proc")
@@ -117,28 +117,28 @@ def test_spawn_viewer_starts_a_detached_viewer_on_loopback_or_reuses_one(monkeyp
     """No display here, so the 'viewer' is the shipped binary as a headless gRPC server
     (a wrapper adding --serve-grpc to the arguments _spawn_viewer gives it)."""
     monkeypatch.setenv("DISPLAY", ":97")
-    port = record._free_port()
-    monkeypatch.setattr(record, "SPAWN_PORT", port)
+    port = viewer._free_port()
+    monkeypatch.setattr(viewer, "SPAWN_PORT", port)
     wrapper = tmp_path / "rerun"
-    wrapper.write_text(f'#!/bin/sh\nexec "{record.rerun_executable()}" --serve-grpc "$@"\n')
+    wrapper.write_text(f'#!/bin/sh\nexec "{viewer.rerun_executable()}" --serve-grpc "$@"\n')
     wrapper.chmod(0o755)
-    monkeypatch.setattr(record, "rerun_executable", lambda: wrapper)
-    started, real = [], record._start_rerun
+    monkeypatch.setattr(viewer, "rerun_executable", lambda: wrapper)
+    started, real = [], viewer._start_rerun
 
     def start(args, **kw):
         started.append(real(args, **kw))
         return started[-1]
 
-    monkeypatch.setattr(record, "_start_rerun", start)
+    monkeypatch.setattr(viewer, "_start_rerun", start)
     try:
-        assert record._spawn_viewer(None) == f"rerun+http://127.0.0.1:{port}/proxy"
+        assert viewer._spawn_viewer(None) == f"rerun+http://127.0.0.1:{port}/proxy"
         (proc,) = started
         assert proc.poll() is None and os.getsid(proc.pid) == proc.pid  # its own session: outlives the run
         assert listening([proc.pid]) == [("127.0.0.1", port)]
-        assert record._spawn_viewer(None) == f"rerun+http://127.0.0.1:{port}/proxy" and len(started) == 1  # reused
+        assert viewer._spawn_viewer(None) == f"rerun+http://127.0.0.1:{port}/proxy" and len(started) == 1  # reused
     finally:
         for proc in started:
-            record._stop(proc)
+            viewer._stop(proc)
 
 
 @pytest.mark.skipif(not LINUX, reason="an X display that is not there: Linux")
@@ -243,7 +243,7 @@ def test_view_web_serves_the_recording_on_loopback_and_stops_on_sigterm(rrd, tmp
         assert all(a == "127.0.0.1" for a, _ in socks), socks  # never 0.0.0.0 / ::
         # what it serves is the recording: pull it back with the shipped binary (itself on loopback)
         pulled = tmp_path / "pulled.rrd"
-        puller = subprocess.Popen([str(record.rerun_executable()), f"rerun+http://127.0.0.1:{grpc_port}/proxy",
+        puller = subprocess.Popen([str(viewer.rerun_executable()), f"rerun+http://127.0.0.1:{grpc_port}/proxy",
                                    "--save", str(pulled), "--bind", "127.0.0.1", "--port", "0"], env=ENV,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
@@ -257,7 +257,7 @@ def test_view_web_serves_the_recording_on_loopback_and_stops_on_sigterm(rrd, tmp
         finally:
             puller.send_signal(signal.SIGINT)
             puller.wait(timeout=10)
-        cmp = subprocess.run([str(record.rerun_executable()), "rrd", "compare", str(rrd), str(pulled)], env=ENV,
+        cmp = subprocess.run([str(viewer.rerun_executable()), "rrd", "compare", str(rrd), str(pulled)], env=ENV,
                              capture_output=True, text=True, timeout=60)
         assert cmp.returncode == 0, cmp.stdout + cmp.stderr
         # and serving it keeps no CPU core busy (rerun 0.41 does, when it loads the file itself)
@@ -275,9 +275,9 @@ def test_view_web_serves_the_recording_on_loopback_and_stops_on_sigterm(rrd, tmp
 
 @pytest.mark.skipif(not LINUX, reason="reads /proc")
 def test_two_web_views_do_not_collide_and_stop_on_ctrl_c(rrd):
-    port = record._free_port()
-    while record._listening(port + 1):
-        port = record._free_port()
+    port = viewer._free_port()
+    while viewer._listening(port + 1):
+        port = viewer._free_port()
     a = start_view(rrd)
     b = start_view(rrd, "--port", str(port))
     try:

@@ -20,7 +20,7 @@ from neuroelbow.movement import FlexionPlan, inverse_table
 
 from rerun.chunk import RrdReader
 
-from neuroelbow.viz import record
+from neuroelbow.viz import record, viewer
 
 ENV = dict(os.environ, RERUN_ANALYTICS="false")
 
@@ -406,7 +406,7 @@ def test_open_recording_runs_the_shipped_viewer(iso_rrd, monkeypatch):
         def wait(self):
             return 0
 
-    monkeypatch.setattr(record.subprocess, "Popen", FakePopen)
+    monkeypatch.setattr(viewer.subprocess, "Popen", FakePopen)
     monkeypatch.setenv("DISPLAY", ":0")  # the native viewer needs one (web=True: tests/test_view.py)
     record.open_recording(iso_rrd)
     exe = record.rerun_executable()

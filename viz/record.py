@@ -43,13 +43,8 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
-import shutil
-import subprocess
-import sys
 import uuid
 from pathlib import Path
-from typing import NamedTuple
 
 import mujoco
 import numpy as np
@@ -58,39 +53,28 @@ from neuroelbow import kernels as K
 from neuroelbow.io import OutputError, atomic_output
 from neuroelbow.measures import lowpass_speed
 
-from .display import display_available  # no rerun import: the CLI asks it at parse time
+from . import viewer as _viewer
+from .kinematics import (_R_MAX_M, _R_MIN_M, _body_name, _geom_axis, _kinematics, _mat2quat,  # noqa: F401
+                         _relative_pose, _transform_points, _xyzw, body_poses, muscle_attachments, site_position)
+from .viewer import (APPLICATION_ID, RecordingNotFoundError, ViewerError, _spawn_viewer,  # noqa: F401
+                     open_recording, rerun_executable, wait_viewer)
 
 rr = rrb = None  # rerun and rerun.blueprint: imported on first use, by _rerun()
 
 
 def _rerun():
-    """Import rerun (~0.7 s) where it is first needed, not when this module is.
-
-    rerun's Rust core logs its own failures (a file writer that died on a full disk) as
-    lines of its own; write_recording turns them into one error naming the file, so they
-    are off unless the user asks for them with RUST_LOG.  The core reads RUST_LOG once,
-    when rerun is imported: it is set to "off" for that import only (when the user has
-    not set it), and the environment is then as it was -- the processes this one starts
-    do not inherit it.  Imported before (by the user), rerun keeps the user's setting."""
+    """rerun (and rerun.blueprint as rrb), imported on first use by viewer._rerun."""
     global rr, rrb
     if rr is None:
-        unset = "RUST_LOG" not in os.environ
-        if unset:
-            os.environ["RUST_LOG"] = "off"
-        try:
-            import rerun
-            import rerun.blueprint
-        finally:
-            if unset:
-                os.environ.pop("RUST_LOG", None)
-        rr, rrb = rerun, rerun.blueprint
+        rr = _viewer._rerun()
+        rrb = _viewer.rrb
     return rr
+
 
 __all__ = ["write_recording", "open_recording", "rerun_executable", "body_poses", "site_position",
            "muscle_attachments", "RecordingNotFoundError", "APPLICATION_ID", "TIMELINE",
            "VIEW_RATE_HZ", "UNIT_DECIMATION", "MUSCLES", "ENTITY_LAYOUT"]
 
-APPLICATION_ID = "neuroelbow"
 TIMELINE = "sim_time"
 VIEW_RATE_HZ = 60.0
 # Per-unit active state and tendon force are logged every UNIT_DECIMATION-th step
@@ -119,67 +103,10 @@ ENTITY_LAYOUT = (
 _C = {"flexor": (214, 39, 40), "extensor": (31, 119, 180), "measured": (30, 30, 30),
       "planned": (150, 150, 150), "filtered": (255, 127, 14), "joint": (44, 160, 44),
       "resistive": (148, 103, 189), "holding": (140, 86, 75)}
-# the 3D muscle lines: colour ramps from _LOW to _HIGH and radius from 3 to 10 mm over
+# the 3D muscle lines: colour ramps from _LOW to _HIGH and radius from _R_MIN_M to _R_MAX_M
+# (kinematics: 3 to 10 mm) over
 # the trial's range of muscle force (min..max over both muscles and all 3D frames)
 _LOW, _HIGH = np.array([120.0, 140.0, 170.0]), np.array([235.0, 30.0, 30.0])
-_R_MIN_M, _R_MAX_M = 0.003, 0.010
-
-
-class RecordingNotFoundError(FileNotFoundError):
-    """The .rrd file does not exist or is not a readable Rerun recording."""
-
-
-# --- rigid-body helpers (MuJoCo's forward kinematics; quaternions w x y z as MuJoCo keeps them) ---
-
-class _Kinematics(NamedTuple):
-    """MuJoCo's forward kinematics at N elbow angles: world poses of every body and
-    world positions of every site."""
-    xpos: np.ndarray  # (N, nbody, 3) m
-    xquat: np.ndarray  # (N, nbody, 4) w x y z
-    xmat: np.ndarray  # (N, nbody, 3, 3), body frame -> world
-    site_xpos: np.ndarray  # (N, nsite, 3) m
-
-
-def _kinematics(model, angle_rad) -> _Kinematics:
-    """``mujoco.mj_kinematics`` on a fresh MjData of model at each elbow angle angle_rad
-    (rad, shape (N,) or scalar): qpos = qpos0 with the joint 'elbow' at the angle."""
-    th = np.atleast_1d(np.asarray(angle_rad, float))
-    n = th.size
-    d = mujoco.MjData(model)
-    d.qpos[:] = model.qpos0
-    qpos, adr = d.qpos, int(model.joint("elbow").qposadr[0])
-    xpos, xquat, xmat, site_xpos = d.xpos, d.xquat, d.xmat, d.site_xpos  # views on d, updated in place
-    out = _Kinematics(np.empty((n, model.nbody, 3)), np.empty((n, model.nbody, 4)),
-                      np.empty((n, model.nbody, 9)), np.empty((n, model.nsite, 3)))
-    for i, a in enumerate(th):
-        qpos[adr] = a
-        mujoco.mj_kinematics(model, d)
-        out.xpos[i], out.xquat[i], out.xmat[i], out.site_xpos[i] = xpos, xquat, xmat, site_xpos
-    return out._replace(xmat=out.xmat.reshape(n, model.nbody, 3, 3))
-
-
-def _relative_pose(k: _Kinematics, body: int, frame: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pose of body in body frame's frame at each of k's angles: translation (N, 3) m and
-    rotation matrix (N, 3, 3) (body frame -> frame's frame)."""
-    rt = np.swapaxes(k.xmat[:, frame], 1, 2)
-    return np.einsum("nij,nj->ni", rt, k.xpos[:, body] - k.xpos[:, frame]), rt @ k.xmat[:, body]
-
-
-def _mat2quat(mat: np.ndarray) -> np.ndarray:
-    """Rotation matrices (N, 3, 3) -> quaternions (N, 4) w x y z (``mju_mat2Quat``)."""
-    out = np.empty((mat.shape[0], 4))
-    for i, m in enumerate(mat.reshape(-1, 9)):
-        mujoco.mju_mat2Quat(out[i], m)
-    return out
-
-
-def _xyzw(q: np.ndarray) -> np.ndarray:
-    """MuJoCo's w x y z to Rerun's x y z w."""
-    return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
-
-
-def _body_name(model, b: int) -> str:
-    return model.body(b).name or f"body{b}"
 
 
 def _body_paths(model) -> dict[int, str]:
@@ -189,93 +116,6 @@ def _body_paths(model) -> dict[int, str]:
         paths[b] = f"{paths[int(model.body_parentid[b])]}/{rr.escape_entity_path_part(_body_name(model, b))}"
     return paths
 
-
-def body_poses(model, angle_rad) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """World pose of every body at elbow angles angle_rad (rad, shape (N,) or scalar):
-    {body name: (translation (N, 3) in m, quaternion (N, 4) x y z w)}, MuJoCo's xpos
-    and xquat after ``mj_kinematics``."""
-    k = _kinematics(model, angle_rad)
-    return {_body_name(model, b): (k.xpos[:, b], _xyzw(k.xquat[:, b])) for b in range(model.nbody)}
-
-
-def site_position(model, site: str, angle_rad) -> np.ndarray:
-    """World position (N, 3) in m of a site (e.g. the forearm's end, ``hand_tip``) at
-    elbow angles angle_rad: MuJoCo's site_xpos after ``mj_kinematics``."""
-    return _kinematics(model, angle_rad).site_xpos[:, model.site(site).id]
-
-
-def _geom_axis(model, g: int) -> tuple[np.ndarray, np.ndarray]:
-    """Endpoints (in its body's frame) of a capsule's or cylinder's axis."""
-    c = np.asarray(model.geom_pos[g], float)
-    d = np.empty(3)
-    mujoco.mju_rotVecQuat(d, np.array([0.0, 0.0, float(model.geom_size[g, 1])]), model.geom_quat[g])
-    return c - d, c + d
-
-
-def _first_geom(model, body: str, types) -> int:
-    b = model.body(body).id
-    for g in range(model.ngeom):
-        if model.geom_bodyid[g] == b and int(model.geom_type[g]) in {int(t) for t in types}:
-            return g
-    raise ValueError(f"body {body!r} has no geom of type {types}")
-
-
-def muscle_attachments(model, moment_arms_m: tuple[float, float]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Where the 3D muscle lines attach: {muscle: (origin in the upper arm's frame,
-    insertion in the forearm's frame)}, each (3,) in m.  Derived from the MJCF at its
-    reference pose:
-
-    * "flexion side" n = joint axis x (forearm direction): the side the forearm turns
-      toward when it flexes (-x in forearm.xml); the extensor lies on the other side;
-    * both origins beside the upper arm's capsule at 80 % of the way from its elbow end
-      to its shoulder end, the flexor's on the flexion side (+n), the extensor's on the
-      other (-n);
-    * flexor insertion (biceps-like) beside the forearm's capsule on the flexion side,
-      20 % of the forearm capsule's length from the joint;
-    * extensor insertion (triceps on the olecranon) behind the joint, the extensor's
-      moment arm r_e proximal to it along the forearm, on the extensor side;
-    * "beside" = at the capsule's radius + 1 cm (the thickest line's radius) from its
-      axis, so the lines show outside the geoms.
-
-    The lines are a picture only: the model's moment arms are the constant actuator
-    gears, not these lines' geometry."""
-    ua = _first_geom(model, "upper_arm", (mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_CYLINDER))
-    fa = _first_geom(model, "forearm", (mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_CYLINDER))
-    j = model.joint("elbow")
-    anchor = np.asarray(j.pos, float)  # in the forearm's frame
-    axis = np.asarray(j.axis, float)
-    # forearm frame: direction from the joint to the far end of the forearm capsule
-    a0, a1 = _geom_axis(model, fa)
-    far = a1 if np.linalg.norm(a1 - anchor) >= np.linalg.norm(a0 - anchor) else a0
-    length_f = 2.0 * float(model.geom_size[fa, 1])
-    fdir = (far - anchor) / np.linalg.norm(far - anchor)
-    n_f = np.cross(axis, fdir)
-    n_f /= np.linalg.norm(n_f)
-    r_fa = float(model.geom_size[fa, 0])
-    # the same directions in the upper arm's frame (reference pose, qpos = qpos0)
-    k = _kinematics(model, model.qpos0[j.qposadr[0]])
-    p, rot = _relative_pose(k, model.body("forearm").id, model.body("upper_arm").id)  # forearm -> upper arm
-    anchor_u = p[0] + rot[0] @ anchor
-    n_u = rot[0] @ n_f
-    u0, u1 = _geom_axis(model, ua)
-    elbow_end, shoulder_end = (u0, u1) if np.linalg.norm(u0 - anchor_u) <= np.linalg.norm(u1 - anchor_u) else (u1, u0)
-    # just outside the capsules (their radius + the thickest line), so the lines show
-    off_u = float(model.geom_size[ua, 0]) + _R_MAX_M
-    off_f = r_fa + _R_MAX_M
-    on_upper = elbow_end + 0.8 * (shoulder_end - elbow_end)
-    r_e = float(moment_arms_m[1])
-    return {
-        "flexor": (on_upper + off_u * n_u, anchor + 0.2 * length_f * fdir + off_f * n_f),
-        "extensor": (on_upper - off_u * n_u, anchor - r_e * fdir - off_f * n_f),
-    }
-
-
-def _transform_points(k: _Kinematics, body: int, pts) -> np.ndarray:
-    """A point (3,) in body's frame, in the world at each of k's angles: (N, 3) m."""
-    return k.xpos[:, body] + k.xmat[:, body] @ np.asarray(pts, float)
-
-
-# --- logging ------------------------------------------------------------------------------
 
 def _times(idx: np.ndarray, dt: float) -> rr.TimeColumn:
     """sim_time column at samples idx: exact integer nanoseconds (k dt)."""
@@ -487,26 +327,6 @@ def _blueprint(*, has_raster: bool, held: bool, n_units: int, look) -> rrb.Bluep
                          rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
 
 
-def rerun_executable() -> Path:
-    """The `rerun` viewer/CLI binary shipped with rerun-sdk (in the rerun_cli package),
-    else the `rerun` beside this Python, else on PATH."""
-    import importlib.util
-
-    spec = importlib.util.find_spec("rerun_cli")
-    cands = []
-    if spec is not None and spec.submodule_search_locations:
-        for d in spec.submodule_search_locations:
-            cands.append(Path(d) / ("rerun.exe" if sys.platform.startswith("win") else "rerun"))
-    cands.append(Path(sys.executable).parent / "rerun")
-    for c in cands:
-        if c.is_file() and os.access(c, os.X_OK):
-            return c
-    w = shutil.which("rerun")
-    if w:
-        return Path(w)
-    raise FileNotFoundError("the rerun executable was not found (is rerun-sdk installed in this Python?)")
-
-
 def write_recording(path, *, scenario: str, res, trial: int, plant, mvc_force_n: float, info: dict,
                     plan=None, detail: str = "full", spawn: bool = False):
     """Write one trial of a run as a Rerun recording.
@@ -710,350 +530,3 @@ def _verify_written(tmp: Path, out: Path) -> None:
                           f"({' '.join(str(e).split())[:200]}); is the disk full?") from None
     if not ok:
         raise OutputError(f"cannot write --rrd {str(out)!r}: the recording came out empty; is the disk full?")
-
-
-# --- viewers: every server started here listens on 127.0.0.1 only (rerun's default is 0.0.0.0) -----
-LOOPBACK = "127.0.0.1"
-SPAWN_PORT = 9876  # rerun's default viewer port; --spawn reuses a viewer already listening there
-VIEWER_START_S = 30.0  # how long a viewer (or the web viewer's server) may take to listen
-
-NO_DISPLAY = ("no display for rerun's viewer (neither DISPLAY nor WAYLAND_DISPLAY is set); "
-              "serve a recording to a browser instead: neuroelbow view --web FILE.rrd")
-
-
-class ViewerError(OSError):
-    """The rerun viewer (or the web viewer's server) could not start, or failed; one line."""
-
-
-def _free_port(avoid=()) -> int:
-    """A TCP port nothing listens on at 127.0.0.1 (the kernel's pick), not in avoid."""
-    import socket
-
-    while True:
-        with socket.socket() as s:
-            s.bind((LOOPBACK, 0))
-            port = s.getsockname()[1]
-        if port not in avoid:
-            return port
-
-
-def _listening(port: int) -> bool:
-    import socket
-
-    with socket.socket() as s:
-        s.settimeout(1.0)
-        return s.connect_ex((LOOPBACK, int(port))) == 0
-
-
-def _die_with_parent():
-    """A preexec_fn (Linux): the child gets SIGTERM when the thread that started it ends,
-    however it ends (SIGKILL included), so a server started here never outlives it.
-    None elsewhere (no prctl)."""
-    import signal
-    import sys
-
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        prctl = libc.prctl
-    except (OSError, AttributeError):
-        return None
-    parent = os.getpid()
-    PR_SET_PDEATHSIG = 1
-
-    def preexec():
-        prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
-        if os.getppid() != parent:  # the parent died before prctl took effect
-            os._exit(1)
-
-    return preexec
-
-
-def _start_rerun(args, *, detach: bool = False, die_with_parent: bool = False) -> subprocess.Popen:
-    """The shipped `rerun` binary with args; stdin and stdout closed, its stderr kept in an
-    unlinked temporary file (for the reason if it fails; rerun's INFO lines are off unless
-    RUST_LOG says otherwise).  detach=True: a session of its own (POSIX), so the viewer
-    outlives this process and a later Ctrl-C in this terminal (as rr.spawn's viewer does).
-    die_with_parent=True: it is sent SIGTERM when this process (the thread that started
-    it) ends, even by SIGKILL (Linux: PR_SET_PDEATHSIG), so a server cannot be left
-    listening."""
-    import tempfile
-
-    env = dict(os.environ, RERUN_APP_ONLY="true")  # as rr.spawn: just the app (no analytics prompt)
-    env.setdefault("RUST_LOG", "warn")
-    log = tempfile.TemporaryFile(mode="a+b")  # O_APPEND: the child's writes never overwrite
-    try:
-        kw = {"start_new_session": True} if detach and os.name == "posix" else {}
-        if die_with_parent and not detach and _die_with_parent() is not None:
-            kw["preexec_fn"] = _die_with_parent()
-        proc = subprocess.Popen([str(rerun_executable()), *map(str, args)], stdin=subprocess.DEVNULL,
-                                stdout=subprocess.DEVNULL, stderr=log, env=env, **kw)
-    except BaseException:
-        log.close()
-        raise
-    proc.log_file, proc.url, proc.pusher = log, None, None
-    import weakref
-
-    weakref.finalize(proc, log.close)  # closed with the process object, if not before
-    return proc
-
-
-def _rerun_error(proc) -> str:
-    """rerun's last error line on stderr (colour codes dropped), or ''."""
-    import re
-
-    log = getattr(proc, "log_file", None)
-    try:
-        log.seek(0, os.SEEK_END)
-        log.seek(max(0, log.tell() - 65536))
-        text = log.read().decode("utf-8", "replace")
-    except (AttributeError, OSError, ValueError):
-        return ""
-    lines = [ln.strip() for ln in re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", text).splitlines() if ln.strip()]
-    for ln in reversed(lines):
-        if "error" in ln.lower() or "panicked" in ln:
-            return ln[:300]
-    return lines[-1][:300] if lines else ""
-
-
-def _stop(proc, timeout_s: float = 5.0) -> None:
-    """Stop a rerun process started here: SIGTERM, then SIGKILL if it is still there after timeout_s."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
-def _close_log(proc) -> None:
-    log = getattr(proc, "log_file", None)
-    if log is not None:
-        log.close()
-
-
-def _wait_listening(proc, ports, what: str, *, settle_s: float = 0.0) -> None:
-    """Until proc listens on every port of 127.0.0.1 (a Python loop: Ctrl-C and SIGTERM work);
-    then, if settle_s, that long more to see it stay up.  ViewerError with rerun's reason if it
-    exits first, or if it does not listen within VIEWER_START_S."""
-    import time
-
-    t_end, pending, settled = time.monotonic() + VIEWER_START_S, list(ports), None
-    while True:
-        if proc.poll() is not None:
-            why = _rerun_error(proc)
-            raise ViewerError(f"{what} exited at once (status {proc.returncode})" + (f": {why}" if why else ""))
-        if pending:
-            pending = [p for p in pending if not _listening(p)]
-            if pending and time.monotonic() > t_end:
-                raise ViewerError(f"{what} did not listen on {LOOPBACK}:{pending[0]} within {VIEWER_START_S:g} s")
-        if not pending:
-            settled = time.monotonic() + settle_s if settled is None else settled
-            if time.monotonic() >= settled:
-                return
-        time.sleep(0.05)
-
-
-@contextlib.contextmanager
-def _sigterm_raises():
-    """While a viewer started here is waited for: SIGTERM raises neuroelbow.io.Terminated (a
-    KeyboardInterrupt, as the CLI's own handler does) when nothing else handles it, so the
-    viewer is stopped instead of being left behind."""
-    import signal
-    import threading
-
-    if (threading.current_thread() is not threading.main_thread()
-            or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL):
-        yield
-        return
-    from neuroelbow.io import Terminated
-
-    def raise_terminated(signum, frame):
-        raise Terminated()
-
-    previous = signal.signal(signal.SIGTERM, raise_terminated)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _spawn_viewer(rec) -> str:
-    """A native Rerun viewer for a live stream; returns the gRPC URL to stream to.
-
-    Reuses a viewer already listening on 127.0.0.1:SPAWN_PORT, else starts the binary
-    shipped with rerun-sdk itself (rr.spawn cannot choose the bind address and would
-    listen on 0.0.0.0): its gRPC server bound to 127.0.0.1:SPAWN_PORT only, in a session
-    of its own so that it stays open after the run, as rr.spawn's does.  Waits in Python
-    (Ctrl-C and SIGTERM work) until it listens and stays up; ViewerError (nothing left
-    running) if there is no display (display_available), if it exits at once or does
-    not listen within VIEWER_START_S.  rec (the stream) is connected by the caller."""
-    url = f"rerun+http://{LOOPBACK}:{SPAWN_PORT}/proxy"
-    if not display_available():
-        raise ViewerError(NO_DISPLAY)
-    if _listening(SPAWN_PORT):
-        return url
-    proc = _start_rerun(["--bind", LOOPBACK, "--port", SPAWN_PORT, "--expect-data-soon", "--memory-limit", "75%"],
-                        detach=True)
-    try:
-        with _sigterm_raises():
-            # a viewer that cannot open its window listens first and quits just after
-            _wait_listening(proc, [SPAWN_PORT], "the rerun viewer", settle_s=0.5)
-    except BaseException:
-        _stop(proc)
-        raise
-    finally:
-        _close_log(proc)  # the detached viewer keeps its own stderr
-    return url
-
-
-def _check_recording(path, *, stores: bool = False):
-    """path, if it is a readable Rerun recording (with stores=True: (path, its recordings'
-    store ids)); else RecordingNotFoundError naming it."""
-    import warnings
-
-    _rerun()
-    from rerun.chunk import RrdReader
-
-    p = Path(path)
-    if not p.exists():
-        raise RecordingNotFoundError(f"recording {str(p)!r} does not exist")
-    if not p.is_file():
-        raise RecordingNotFoundError(f"recording {str(p)!r} is not a file")
-    if not os.access(p, os.R_OK):
-        raise RecordingNotFoundError(f"recording {str(p)!r} cannot be read (permission denied)")
-    try:
-        with warnings.catch_warnings():  # a file without footer (streamed, cut short) is still viewable
-            warnings.simplefilter("ignore")
-            found = RrdReader(p).recordings()
-    except Exception as e:  # the reader's own reason, e.g. 'Not an RRD file: expected FourCC header'
-        raise RecordingNotFoundError(f"{str(p)!r} is not a readable Rerun recording (.rrd): {e}") from None
-    if not found:
-        raise RecordingNotFoundError(f"{str(p)!r} is not a readable Rerun recording (.rrd): it holds no recording")
-    return (p, found) if stores else p
-
-
-def _push_recording(p: Path, store, url: str) -> dict:
-    """Stream the .rrd at p into the rerun server at url, from a daemon thread; returns
-    {"thread", "error"} (error: None, or one line once it failed).  The stream takes the
-    file's own application and recording ids, so the server then holds exactly the file's
-    stores (its recording and blueprint), no extra empty recording."""
-    import threading
-
-    _rerun()
-    state = {"error": None}
-
-    def push():
-        try:
-            rec = rr.RecordingStream(store.application_id or APPLICATION_ID,
-                                     recording_id=store.recording_id or uuid.uuid4(), send_properties=False)
-            rec.set_sinks(rr.GrpcSink(url))
-            rec.log_file_from_path(p)  # rerun's .rrd importer: every message as it is in the file
-            rec.flush()
-            rec.disconnect()
-        except Exception as e:  # the server stopped (Ctrl-C) or failed
-            state["error"] = (str(e).strip().splitlines() or [type(e).__name__])[0]
-
-    state["thread"] = threading.Thread(target=push, name="neuroelbow-view-push", daemon=True)
-    state["thread"].start()
-    return state
-
-
-def _serve_web(p: Path, store, port: int | None) -> subprocess.Popen:
-    """rerun's web viewer (HTTP) and a gRPC server holding the recording, both on
-    127.0.0.1: on free ports, or on port and port + 1.  The file is not named on rerun's
-    command line but streamed in from here: rerun 0.41 serving a file it loaded itself
-    keeps one CPU core busy for as long as it runs (an idle server streamed to does not)."""
-    from urllib.parse import quote
-
-    attempts = 1 if port is not None else 3  # a free port may be taken before rerun binds it
-    for attempt in range(attempts):
-        if port is not None:
-            web_port, grpc_port = int(port), int(port) + 1
-            busy = [q for q in (web_port, grpc_port) if _listening(q)]
-            if busy:
-                raise ViewerError(f"port {busy[0]} of {LOOPBACK} is in use (the web viewer needs port "
-                                  f"{web_port} for HTTP and {grpc_port} for the recording)")
-        else:
-            grpc_port = _free_port()
-            web_port = _free_port(avoid={grpc_port})
-        proc = _start_rerun(["--bind", LOOPBACK, "--port", grpc_port, "--web-viewer-port", web_port, "--serve-web"],
-                            die_with_parent=True)  # never left listening by a killed `view --web`
-        try:
-            with _sigterm_raises():
-                _wait_listening(proc, [web_port, grpc_port], "rerun's web viewer server")
-            break
-        except BaseException as e:
-            exited = proc.poll() is not None
-            _stop(proc)
-            _close_log(proc)
-            if not (isinstance(e, ViewerError) and exited and attempt + 1 < attempts):
-                raise
-    grpc_url = f"rerun+http://{LOOPBACK}:{grpc_port}/proxy"
-    proc.url = f"http://{LOOPBACK}:{web_port}/?url={quote(grpc_url, safe='')}"
-    proc.pusher = _push_recording(p, store, grpc_url)
-    return proc
-
-
-def open_recording(path, *, web: bool = False, wait: bool = False, port: int | None = None) -> subprocess.Popen:
-    """Open a saved .rrd in the viewer shipped with rerun-sdk (the `rerun` binary of the
-    rerun_cli package).  Every server it starts listens on 127.0.0.1 only, on free ports
-    (two viewers never collide).
-
-    web=False: the native viewer; needs a display (ViewerError when display_available()
-    is False).  web=True: rerun's web viewer served over HTTP (`rerun --serve-web`; no
-    browser is opened, none is needed here), the recording on a gRPC server beside it:
-    on free ports, or on port (HTTP) and port + 1 (gRPC).  Returns once both listen, the
-    address to open in a browser as ``proc.url`` (the recording streams in meanwhile).
-
-    Raises RecordingNotFoundError (a FileNotFoundError) naming the path when it does not
-    exist or is not a readable Rerun recording, ViewerError (an OSError, one line) when
-    the viewer cannot start.  Returns the viewer's process; wait=True: waited for with
-    :func:`wait_viewer` first (so Ctrl-C or SIGTERM stop it)."""
-    p, stores = _check_recording(path, stores=True)
-    if web:
-        proc = _serve_web(p, stores[0], port)
-    else:
-        if not display_available():
-            raise ViewerError(NO_DISPLAY)
-        proc = _start_rerun(["--bind", LOOPBACK, "--port", 0, p])  # port 0: a free one
-    if wait:
-        wait_viewer(proc)
-    return proc
-
-
-def wait_viewer(proc) -> int:
-    """Wait for a viewer that open_recording started until it exits; 0 when it exits with
-    status 0 (its window closed), ViewerError naming rerun's last error line when it fails
-    (or when streaming the recording into the web viewer's server failed).  Ctrl-C and
-    SIGTERM stop it (SIGTERM, then SIGKILL after 5 s: nothing is left running) and are
-    raised again (KeyboardInterrupt, neuroelbow.io.Terminated; the CLI exits 130 / 143)."""
-    import signal
-
-    pusher = getattr(proc, "pusher", None)
-    try:
-        with _sigterm_raises():
-            while True:
-                try:
-                    rc = proc.wait(timeout=0.2)
-                    break
-                except subprocess.TimeoutExpired:
-                    pass
-                if pusher is not None and pusher["error"] is not None:
-                    raise ViewerError("could not stream the recording into rerun's web viewer server: "
-                                      f"{pusher['error']}")
-        if rc == -getattr(signal, "SIGINT", 2):  # Ctrl-C reached the viewer first
-            raise KeyboardInterrupt
-        if rc != 0:
-            why = _rerun_error(proc)
-            raise ViewerError(f"the rerun viewer exited with status {rc}" + (f": {why}" if why else ""))
-        return 0
-    finally:
-        _stop(proc)
-        if pusher is not None:
-            pusher["thread"].join(timeout=5)  # its stream fails at once once the server is gone
-        _close_log(proc)

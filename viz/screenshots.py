@@ -95,7 +95,7 @@ def screenshot(rrd: Path, png: Path, *, min_wait_s: float = 30.0, max_wait_s: fl
     are identical or max_wait_s.  at_fraction: then put the viewer's time cursor at
     this fraction of the recording's time range (a click on the time panel's scrubber)
     and let it settle again."""
-    from .record import rerun_executable
+    from .viewer import rerun_executable
 
     pw_dir = ensure_playwright()
     grpc_port, web_port = _free_port(), _free_port()

@@ -1,0 +1,91 @@
+"""The package's one JIT policy (jit, ijit, pjit) and numba's threading layer, chosen
+where the kernels first run (use_threading_layer; get_num_threads / set_num_threads)."""
+
+from __future__ import annotations
+
+import functools
+import os
+import threading
+
+import numba
+
+
+
+# Threading layer: a fork-safe one unless the user chose one.  numba's default on
+# Linux is GNU OpenMP, which aborts a child process that forks after a parallel run
+# ("fork() called from a process already using GNU OpenMP"), as multiprocessing and
+# Dask do.  "forksafe" picks TBB where it is installed, else numba's own workqueue.
+# workqueue is not thread-safe, so every parallel kernel is entered under one lock
+# (PARALLEL_LOCK): calls from several Python threads take turns instead of aborting.
+# The layer is chosen where the kernels first run, not at import (importing the
+# package changes no library's configuration): numba reads THREADING_LAYER once, when
+# it first starts its thread pool -- a parallel kernel's first call (compiling it or
+# loading it from the cache) or numba.get/set_num_threads -- so every such entry of
+# the package goes through use_threading_layer first: pjit's wrapper, and
+# get_num_threads / set_num_threads below (use these, not numba's, before a run).
+PARALLEL_LOCK = threading.Lock()
+_LAYER_LOCK = threading.Lock()
+_LAYER_CHOSEN = False
+
+
+def use_threading_layer() -> None:
+    """Choose numba's threading layer ("forksafe") unless the user chose one (the
+    environment variable NUMBA_THREADING_LAYER, or numba.config.THREADING_LAYER set
+    to anything but "default"); once per process, before numba's pool starts.  If
+    numba's pool already started (a parallel numba function of the user's ran first),
+    the layer it started with stays: numba cannot change it."""
+    global _LAYER_CHOSEN
+    if _LAYER_CHOSEN:
+        return
+    with _LAYER_LOCK:
+        if not _LAYER_CHOSEN:
+            if "NUMBA_THREADING_LAYER" not in os.environ and numba.config.THREADING_LAYER == "default":
+                numba.config.THREADING_LAYER = "forksafe"
+            _LAYER_CHOSEN = True
+
+
+def get_num_threads() -> int:
+    """numba.get_num_threads, after choosing the threading layer (which starts numba's pool)."""
+    use_threading_layer()
+    return numba.get_num_threads()
+
+
+def set_num_threads(n: int) -> None:
+    """numba.set_num_threads, after choosing the threading layer (which starts numba's pool)."""
+    use_threading_layer()
+    numba.set_num_threads(n)
+
+
+# One JIT policy for the package (numba-stats' habit): cached to disk so a second
+# process does not recompile, numpy error model (division by zero gives inf/nan
+# like NumPy rather than raising), and no GIL so MuJoCo threads may run alongside.
+jit = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True)
+# inner scalar kernels, inlined at numba IR level into their callers
+ijit = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True, inline="always")
+
+
+def pjit(fn):
+    """A parallel kernel (prange over trials), entered under PARALLEL_LOCK.  Call it
+    from Python only; the compiled dispatcher is ``.dispatcher``."""
+    disp = numba.njit(cache=True, error_model="numpy", nogil=True, parallel=True)(fn)
+
+    @functools.wraps(fn)
+    def locked(*args):
+        if not _LAYER_CHOSEN:
+            use_threading_layer()  # before numba compiles or loads it: that starts its pool
+        with PARALLEL_LOCK:
+            return disp(*args)
+
+    locked.dispatcher = disp
+    return locked
+
+
+def source_digests(*names: str) -> dict[str, str]:
+    """{file name: SHA-256 of its bytes} of this package's source files names: what a
+    module of compiled code records of the files whose values it bakes in (numba's
+    cache checks only the module's own file; tests/test_kernels.py compares)."""
+    import hashlib
+    from pathlib import Path
+
+    here = Path(__file__).parent
+    return {n: hashlib.sha256((here / n).read_bytes()).hexdigest() for n in names}

@@ -1,0 +1,281 @@
+"""The compiled loop's inputs and constants: the indices of the constant vector mp (P_*),
+the output channels (CH_*), the controller and field kinds, the error codes, pack_params
+and unit_constants, and the input groups (PlantIn, MuscleIn, UnitState, ControlIn,
+Outputs) with conform.
+
+The compiled kernels (neuroelbow.kernels) read these constants as compile-time values,
+and numba's cache checks only the file that defines a cached function: a change here
+would leave kernels.py's cached machine code built on the old values.  So kernels.py
+records this file's SHA-256 (KERNEL_INPUTS_SHA256) and tests/test_kernels.py fails until
+it is updated, which changes kernels.py and so invalidates its cache."""
+
+from __future__ import annotations
+
+import functools
+import math
+import typing
+from typing import NamedTuple
+
+import numpy as np
+
+from .params import ModelParams
+from .pool import peak_forces, recruitment_thresholds, tendon_stiffness
+
+
+# --- indices into the constant vector mp -------------------------------------------------
+(P_C, P_TAU_ACT, P_TAU_REL, P_Q0, P_G, P_LAM, P_SLACK, P_LOPT, P_W, P_AREL, P_BREL,
+ P_FECC, P_SIGMA, P_FLIN, P_GAIN, P_MFR, P_FRMAX, P_CV, P_REFR) = range(19)
+# the common synaptic input (its SD as a fraction of E, the low-pass filter's
+# biquad coefficients normalised to unit output variance, the correlation between
+# the muscles, the excitation's upper bound) and the drive-dependent ISI CV
+(P_CI_SD, P_CI_B0, P_CI_B1, P_CI_B2, P_CI_A1, P_CI_A2, P_CI_RHO, P_EMAX,
+ P_CV_MODEL, P_CV_FLOOR, P_CV_EXCESS, P_CV_DECAY) = range(19, 31)
+# the resting units' floor (muscle.resting_active_state, docs/model.md §9.1): a unit
+# whose active state is at or below mp[P_QREST] holds no force and its CE follows
+# l_mtc with the tendon at its slack length; -1 (never: q >= q0 > 0) for "q0", the paper
+(P_QREST, NPARAM) = range(31, 33)
+QREST_OFF = -1.0
+# "zero": q = (rho gamma)^3 / (1 + (rho gamma)^3); below 1e-9 (gamma < ~2e-8 mol/l, a
+# silent unit ~1.2 s after its last discharge, or never recruited: q = 0) the unit is
+# force-free.  What the floor leaves out: a force of at most ~1.5e-9 Fmax F_isom, and
+# the linear eccentric tangent's q-independent viscosity (~0.003 Fmax N per m/s)
+QREST_ZERO = 1e-9
+RESTING_ACTIVE_STATES = ("q0", "zero")
+CV_CONSTANT, CV_MORITZ2005 = 0, 1  # values of mp[P_CV_MODEL]
+CV_MODELS = {"constant": CV_CONSTANT, "moritz2005": CV_MORITZ2005}
+E_MAX = 100.0  # the excitation's bound: E = 100 is the maximal voluntary drive (isometric.MVC_EXCITATION)
+
+# --- output channels of simulate() ------------------------------------------------------
+(CH_F_FLEX, CH_F_EXT, CH_E_FLEX, CH_E_EXT, CH_ANGLE, CH_VEL, CH_TORQUE, CH_HOLD,
+ CH_RESIST, NCHANNEL) = range(10)
+CHANNELS = ("flexor_force_n", "extensor_force_n", "flexor_excitation", "extensor_excitation",
+            "angle_rad", "velocity_rad_s", "joint_torque_nm", "holding_torque_nm",
+            "resistive_torque_nm")
+
+# --- controller kinds and field kinds ---------------------------------------------------
+CTRL_CONSTANT, CTRL_MOVEMENT = 0, 1
+FIELD_NONE, FIELD_COULOMB, FIELD_VISCOUS, FIELD_LOAD = 0, 1, 2, 3
+CTRL_KINDS = (CTRL_CONSTANT, CTRL_MOVEMENT)  # those simulate() has a branch for
+FIELD_KINDS = (FIELD_NONE, FIELD_COULOMB, FIELD_VISCOUS, FIELD_LOAD)  # those field_torque() has
+
+# --- error codes reported by simulate(), and the columns of its error table -------------
+ERR_NONE, ERR_NONFINITE, ERR_RANGE, ERR_RESET = 0, 1, 2, 3
+E_CODE, E_STEP, E_VALUE, NERR = range(4)  # err[i]: code, step it happened at, offending value
+
+
+@functools.lru_cache(maxsize=16)
+def common_input_filter(cutoff_hz: float, dt: float):
+    """(b, a): the common input's low-pass filter, a 2nd-order Butterworth
+    (scipy.signal.butter, bilinear transform at the step dt), with b scaled so that
+    unit-variance white noise in gives unit variance out (the impulse response's
+    energy, summed over 200 time constants of the cutoff, is 1).  Read-only arrays.
+
+    Designed once per (cutoff, dt) per process (lru_cache), not at every
+    build_state: the energy's dot product of ~10^4 samples is a multi-threaded
+    OpenBLAS call, and OpenBLAS's threads then spin-wait for a while, taking a core
+    from the next parallel kernel on a 2-core machine.  Designed per run, that spin
+    was what bench (b') measured as the common input's 2-thread cost (+7-20 %; +1 %
+    without it)."""
+    from scipy import signal
+
+    b, a = signal.butter(2, cutoff_hz, btype="low", fs=1.0 / dt)
+    n = int(math.ceil(200.0 / (2.0 * math.pi * cutoff_hz * dt)))
+    imp = np.zeros(n)
+    imp[0] = 1.0
+    h = signal.lfilter(b, a, imp)
+    b = b / math.sqrt(float(np.dot(h, h)))
+    b.flags.writeable = False
+    a.flags.writeable = False
+    return b, a
+
+
+def pack_params(params: ModelParams, dt: float | None = None) -> np.ndarray:
+    """The constant vector mp, shape (NPARAM,).  dt (s): the step, needed to design
+    the common input's filter; without it (the noise-free static relations) the
+    common input is left off (P_CI_SD = 0)."""
+    m, p = params.muscle, params.pool
+    mp = np.zeros(NPARAM)
+    mp[P_C], mp[P_TAU_ACT], mp[P_TAU_REL], mp[P_Q0] = m.c_mol_l, m.tau_act_s, m.tau_rel_s, m.q0
+    mp[P_QREST] = QREST_OFF
+    if m.resting_active_state == "zero":  # no resting floor: q0 out of eq. 2, silent units force-free
+        mp[P_Q0], mp[P_QREST] = 0.0, QREST_ZERO
+    mp[P_G], mp[P_LAM], mp[P_SLACK], mp[P_LOPT] = m.G_l_mol, m.lam, m.lse_slack_m, m.lce_opt_m
+    mp[P_W], mp[P_AREL], mp[P_BREL] = m.width, m.a_rel, m.b_rel_per_s
+    mp[P_FECC], mp[P_SIGMA], mp[P_FLIN] = m.f_ecc, m.sigma, m.f_lin_frac
+    mp[P_GAIN], mp[P_MFR], mp[P_FRMAX] = p.rate_gain_pps, p.min_rate_pps, p.max_rate_pps
+    mp[P_CV], mp[P_REFR] = p.isi_cv, p.refractory_s
+    mp[P_EMAX] = E_MAX
+    mp[P_CV_MODEL] = CV_MODELS[p.isi_cv_model]
+    mp[P_CV_FLOOR], mp[P_CV_EXCESS], mp[P_CV_DECAY] = p.isi_cv_floor, p.isi_cv_excess, p.isi_cv_decay_e
+    if p.common_input_sd > 0.0 and dt is not None:
+        b, a = common_input_filter(p.common_input_cutoff_hz, dt)
+        mp[P_CI_SD], mp[P_CI_RHO] = p.common_input_sd, p.common_input_correlation
+        mp[P_CI_B0], mp[P_CI_B1], mp[P_CI_B2] = b
+        mp[P_CI_A1], mp[P_CI_A2] = a[1], a[2]
+    return mp
+
+
+def unit_constants(params: ModelParams, n_muscles: int = 2):
+    """(rte, fmax, kse), each shape (M, U): both muscles share the pool (an equivalent pair)."""
+    rte = recruitment_thresholds(params.pool)
+    fmax = peak_forces(params.pool)
+    kse = tendon_stiffness(fmax, params.muscle)
+    tile = lambda a: np.ascontiguousarray(np.broadcast_to(a, (n_muscles, a.size)))
+    return tile(rte), tile(fmax), tile(kse)
+
+
+# ========================================================================================
+# The compiled loop's inputs, grouped by meaning (see the module docstring)
+# ========================================================================================
+class PlantIn(NamedTuple):
+    """The plant as simulate() sees it (built by engine.run from a plant.Plant)."""
+
+    mj_step: int  # address of MuJoCo's mj_step (plant.mj_step_address())
+    model: int  # address of the mjModel
+    addrs: np.ndarray  # (T, NADDR) int64: each trial's MjData and its buffers, columns A_*
+    s_angle: int  # sensordata offsets of the joint angle (rad),
+    s_velocity: int  # its velocity (rad/s)
+    s_torque: int  # and the joint torque (N m)
+    r_flex: float  # flexor moment arm (m)
+    r_ext: float  # extensor moment arm (m)
+    theta_ref: float  # joint angle (rad) at which both l_mtc = lmtc_ref
+    lmtc_ref: float  # musculotendon length (m) at theta_ref
+    q_lo: float  # range guard (rad): a trial whose angle leaves [q_lo, q_hi] is stopped
+    q_hi: float
+
+
+class MuscleIn(NamedTuple):
+    """The muscles' constants: per unit (unit_constants) and scalar (pack_params)."""
+
+    rte: np.ndarray  # (M, U) recruitment thresholds (excitation)
+    fmax: np.ndarray  # (M, U) peak forces (N)
+    kse: np.ndarray  # (M, U) tendon stiffness (N/m^2)
+    keys: np.ndarray  # (T, M, U) uint64 random-stream keys
+    mp: np.ndarray  # (NPARAM,) scalar constants, indexed by P_*
+    isi_cv: np.ndarray  # (M,) each muscle's ISI CV (pool.isi_cv, or 0 to silence one muscle's noise)
+    rate_mode: np.ndarray  # (M,) uint8: 1 = no discharges, each unit held at its mean stimulation
+
+
+_NO_CI = np.zeros((0, 2, 2))  # UnitState.ci when the common input is off (never touched)
+
+
+class UnitState(NamedTuple):
+    """Per-unit state, each (T, M, U), updated in place: the first five carry over
+    from step to step, out_* are what the last step produced.  ci (T, M, 2): each
+    muscle's common-input filter state (two biquad registers); only read and
+    written when mp[P_CI_SD] > 0 (engine.build_state always allocates it)."""
+
+    g: np.ndarray  # Ca2+ concentration gamma (mol/l)
+    l: np.ndarray  # CE length lce (m)
+    n: np.ndarray  # held normalised firing rate nFR
+    tn: np.ndarray  # next discharge time (s); inf = not recruited
+    c: np.ndarray  # uint64 draw counter of the unit's stream
+    out_f: np.ndarray  # tendon force (N)
+    out_q: np.ndarray  # active state q
+    out_s: np.ndarray  # uint8: discharged in the step
+    ci: np.ndarray = _NO_CI  # (T, M, 2) common-input filter state
+
+
+# placeholders of ControlIn's arrays for controllers that do not use them (never
+# written; writable, so they type like the arrays they stand for: one specialisation)
+_NO_E0 = np.zeros((1, 2))
+_NO_PLAN = np.zeros(0)
+_NO_TABLE = np.zeros((2, 2))
+_NO_PLAN_M = np.zeros((2, 0))
+_NO_INDEX = np.zeros(0, dtype=np.int64)
+
+
+class ControlIn(NamedTuple):
+    """The controller (kind CTRL_*, and each kind's constants) and the resistive
+    field.  Every field but kind has a default, so a controller names only its own."""
+
+    kind: int  # CTRL_CONSTANT or CTRL_MOVEMENT
+    # CTRL_CONSTANT
+    e0: np.ndarray = _NO_E0  # (T, M) excitations held for the whole run
+    # CTRL_MOVEMENT (neuroelbow.movement): plan sampled at t = k dt, k = 0..nsteps-1
+    plan_angle: np.ndarray = _NO_PLAN  # planned angle (rad)
+    plan_speed: np.ndarray = _NO_PLAN  # planned speed (rad/s)
+    plan_torque: np.ndarray = _NO_PLAN  # feed-forward torque (N m)
+    plan_ext: np.ndarray = _NO_PLAN  # external torque on the joint (N m), e.g. an impedance probe; empty = none
+    kp: float = 0.0  # PD feedback on the angle error (N m/rad)
+    kd: float = 0.0  # and on the speed error (N m s/rad)
+    f_cc: float = 0.0  # co-contraction force of each muscle (N)
+    plan_cc: np.ndarray = _NO_PLAN  # per step, replacing f_cc where given (co-contraction rising with load)
+    plan_gain: np.ndarray = _NO_PLAN  # per step, a factor on kp and kd where given (gains scaling with activation)
+    delay_steps: int = 0  # feedback delay (steps); sizes Outputs' delay lines
+    feedback: bool = False  # PD feedback on
+    inv_table: np.ndarray = _NO_TABLE  # (NL, NF) excitation at (l_mtc, force), see interp_excitation
+    inv_l0: float = 0.0  # its grid: lengths inv_l0 + i inv_dl (m),
+    inv_dl: float = 1.0
+    inv_df: float = 1.0  # forces j inv_df (N)
+    # the feed-forward excitation (M, nsteps; several conditions: concatenated like the
+    # other plans) that makes the noise-free muscles deliver
+    # the plan's forces along the planned kinematics (movement.feedforward_excitation);
+    # empty = the static inverse at the current length.  Feedback adds the difference
+    # the inverse table gives between the plan's force and plan + feedback
+    plan_e: np.ndarray = _NO_PLAN_M
+    # the resistive field (any controller), torque in field_torque
+    field_kind: int = FIELD_NONE  # FIELD_*
+    field_level: float = 0.0  # N m (load, coulomb) or N m s/rad (viscous)
+    field_omega0: float = 1.0  # rad/s: the coulomb field's smoothing speed
+    # several conditions in one batch (neuroelbow.study; empty = one condition, the
+    # fields above): condition c's plan rows are plan_*[cond_off[c]:cond_off[c] +
+    # cond_nsteps[c]] (plans concatenated), trial i runs condition trial_cond[i]
+    # for its own cond_nsteps steps, against the field cond_field_* of its condition
+    trial_cond: np.ndarray = _NO_INDEX  # (T,) int64
+    cond_off: np.ndarray = _NO_INDEX  # (C,) int64 offsets into the plan arrays
+    cond_nsteps: np.ndarray = _NO_INDEX  # (C,) int64 steps of each condition's run
+    cond_field_kind: np.ndarray = _NO_INDEX  # (C,) int64 FIELD_*
+    cond_field_level: np.ndarray = _NO_PLAN  # (C,) N m or N m s/rad
+    cond_field_omega0: np.ndarray = _NO_PLAN  # (C,) rad/s
+
+
+class Outputs(NamedTuple):
+    """What simulate() writes besides the units, kept by the caller so a run may
+    be cut into chunks."""
+
+    hist: np.ndarray  # (T, NCHANNEL, nsteps) the record, channels CH_*
+    err: np.ndarray  # (T, NERR): E_CODE (ERR_*), E_STEP, E_VALUE; a trial with a code set is skipped
+    det_trial: int  # trial whose units are recorded (-1: none)
+    det_f: np.ndarray  # (nsteps, M, U) its unit forces (N), or size 0
+    det_q: np.ndarray  # (nsteps, M, U) active states, or size 0
+    det_s: np.ndarray  # (nsteps, M, U) uint8 discharges, or size 0
+    buf_angle: np.ndarray  # (T, delay_steps + 1) the feedback delay lines: angle (rad)
+    buf_speed: np.ndarray  # and speed (rad/s), ring buffers indexed k % (delay_steps + 1)
+    # discharges per unit counted over a window of each trial's own steps (the CV
+    # window: the active-unit count): trial i counts steps win_k[i, 0] <= k <
+    # win_k[i, 1] into win_n[i] (M, U); win_n of size 0 counts nothing
+    win_k: np.ndarray = np.zeros((0, 2), dtype=np.int64)  # (T, 2) int64
+    win_n: np.ndarray = np.zeros((0, 0, 0), dtype=np.int32)  # (T, M, U) int32
+
+
+@functools.lru_cache(maxsize=None)
+def _casts(cls):
+    """Per field of a group class: float, int or bool for a scalar, else None."""
+    hints = typing.get_type_hints(cls)  # resolves the string annotations
+    return tuple(hints[f] if hints[f] in (float, int, bool) else None for f in cls._fields)
+
+
+def conform(group):
+    """An input group (PlantIn, MuscleIn, ControlIn: arrays may be copied) with each
+    scalar field cast to its annotated type and each array made C-contiguous and
+    writable.  A float where an int is declared (or a numpy bool, a read-only
+    table) would make numba compile, and cache, another specialisation of
+    simulate; this keeps one.  An int field refuses a non-integral value."""
+    vals = []
+    for name, cast, v in zip(group._fields, _casts(type(group)), group):
+        if cast is int:
+            if v != int(v):
+                raise ValueError(f"{type(group).__name__}.{name} must be an integer, not {v!r}")
+            v = int(v)
+        elif cast is not None:
+            v = cast(v)
+        elif isinstance(v, np.ndarray) and not (v.flags.c_contiguous and v.flags.writeable):
+            v = np.array(v, order="C")
+        vals.append(v)
+    group = type(group)(*vals)
+    if isinstance(group, ControlIn) and (group.kind not in CTRL_KINDS or group.field_kind not in FIELD_KINDS
+                                         or any(int(k) not in FIELD_KINDS for k in group.cond_field_kind)):
+        raise ValueError(f"controller kind {group.kind} / field kind {group.field_kind} has no kernel branch "
+                         f"(CTRL_KINDS {CTRL_KINDS}, FIELD_KINDS {FIELD_KINDS})")
+    return group
