@@ -280,6 +280,12 @@ def start(spec: str):
     cluster stopped, and the KeyboardInterrupt (neuroelbow.io.Terminated) raised."""
     kind, where = check_scheduler(spec)
     box: dict = {}
+    # the start's end, as an Event: not Thread.join, which a KeyboardInterrupt raised
+    # inside it leaves believing the thread has ended (CPython 3.11's
+    # _wait_for_tstate_lock marks a thread still running as stopped), so the cluster
+    # it went on to start was never closed here and distributed's exit hook closed it
+    # with a traceback
+    done = threading.Event()
 
     def run():
         try:
@@ -300,15 +306,17 @@ def start(spec: str):
                 box["result"] = (Client(addr, timeout=f"{CONNECT_TIMEOUT_S:g}s"), None)
         except BaseException as e:  # noqa: BLE001  (raised again in the caller's thread)
             box["error"] = e
+        finally:
+            done.set()
 
     t = threading.Thread(target=run, name="neuroelbow-dask-start", daemon=True)
     t.start()
     try:
-        while t.is_alive():
-            t.join(0.1)
+        while not done.wait(0.1):
+            pass
     except KeyboardInterrupt:
         with signals_held():
-            t.join(_START_WAIT_S)
+            done.wait(_START_WAIT_S)
             if "result" in box:
                 close(*box["result"])
         raise
@@ -323,32 +331,12 @@ def start(spec: str):
     return client, cluster, threads
 
 
-# how many times close() tries to stop a local cluster whose close did not finish
-CLOSE_ATTEMPTS = 3
-
-
 def close(client, cluster) -> None:
-    """Close a client and its local cluster (signals held meanwhile).  A cluster whose
-    close did not finish (cut short while a signal was handled, or failing inside
-    distributed) is closed again, up to CLOSE_ATTEMPTS times: one left unclosed is
-    closed once more by distributed's own exit hook, which can fail there and print a
-    traceback ("Exception ignored in atexit callback": distributed's sync,
-    UnboundLocalError) after the command's one line."""
+    """Close a client and its local cluster (signals held meanwhile)."""
     with signals_held():
-        if client is not None:
-            try:
-                client.close()
-            except Exception:  # noqa: BLE001  (a client already half gone: nothing more to do)
-                pass
-        for _ in range(CLOSE_ATTEMPTS if cluster is not None else 0):
-            try:
-                cluster.close()
-            except Exception:  # noqa: BLE001  (tried again below, while it is not closed)
-                pass
-            if str(getattr(cluster, "status", "closed")).rsplit(".", 1)[-1] == "closed":
-                break
-        else:
-            if cluster is not None:
-                # still not closed: distributed's exit hook would try once more and fail
-                # loudly; its worker processes end with this one (daemonic children)
-                cluster.shutdown_on_close = False
+        for obj in (client, cluster):
+            if obj is not None:
+                try:
+                    obj.close()
+                except Exception:  # noqa: BLE001  (a cluster already half gone: nothing more to do)
+                    pass

@@ -333,6 +333,40 @@ def test_sigterm_twice_is_one_line_and_a_consistent_study_json(tiny, tmp_path):
         kill_all(pids)
 
 
+def test_a_cluster_started_after_ctrl_c_is_closed_by_start(monkeypatch):
+    """The cause of the traceback above, seen only under load: a KeyboardInterrupt
+    raised inside Thread.join leaves CPython 3.11 believing the thread ended while it
+    still ran, so start() found no cluster to close, and the one the thread went on to
+    start was closed by distributed's exit hook with a traceback.  Here the start
+    takes 1 s and Ctrl-C comes 0.2 s into it: the cluster started must be closed."""
+    import _thread
+
+    from neuroelbow import cluster as C
+
+    closed = []
+
+    class Fake:
+        def __init__(self, name):
+            self.name = name
+
+        def close(self):
+            closed.append(self.name)
+
+    def slow_start(n):
+        time.sleep(1.0)
+        return Fake("client"), Fake("cluster")
+
+    monkeypatch.setattr(C, "_local_cluster", slow_start)
+    timer = threading.Timer(0.2, _thread.interrupt_main)
+    timer.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            C.start("local:1")
+    finally:
+        timer.cancel()
+    assert closed == ["client", "cluster"]
+
+
 INTERRUPT_AT_IMPORT = """
 import os, signal, sys
 
