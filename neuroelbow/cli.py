@@ -37,17 +37,27 @@ class _Parser(argparse.ArgumentParser):
         super().__init__(*args, **kw)
         self._lazy_fields = []
 
-    def _fields_option(self, *flags, **kw):
+    def _fields_option(self, *flags, role="kind", **kw):
+        """An option naming a field kind (role "kind": choices, default and help from
+        neuroelbow.fields) or giving a field's level (role "level": its help lists
+        each kind's unit), filled in on use."""
         action = self.add_argument(*flags, **kw)
-        self._lazy_fields.append(action)
+        self._lazy_fields.append((action, role))
         return action
 
     def _fill_fields(self):
         if self._lazy_fields:
+            from .fields import FIELD_KINDS
             from .movement import DEFAULT_FIELD, FIELDS
 
-            for action in self._lazy_fields:
-                action.default, action.choices = DEFAULT_FIELD, FIELDS
+            for action, role in self._lazy_fields:
+                if role == "kind":
+                    action.default, action.choices = DEFAULT_FIELD, FIELDS
+                    action.help = "resistive field (default %s): " % DEFAULT_FIELD + "; ".join(
+                        f"{k.name} = {k.formula}" for k in FIELD_KINDS.values())
+                else:
+                    action.help = (action.help or "") + " (" + ", ".join(
+                        f"{k.level_unit} for {k.name}" for k in FIELD_KINDS.values() if k.name != "none") + ")"
             self._lazy_fields = []
 
     def parse_known_args(self, args=None, namespace=None):
@@ -112,9 +122,7 @@ def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
     def flex_common(sp):
         sp.add_argument("--amplitude", default=40.0, type=number, help="flexion amplitude in deg (default 40)")
         sp.add_argument("--start", default=40.0, type=number, help="start angle in deg of flexion (default 40)")
-        sp._fields_option("--field",  # default and choices: neuroelbow.movement's, filled in on use
-                        help="resistive field: load = -R N m at every speed (default), coulomb = "
-                             "-R tanh(omega / 1 deg/s) N m, viscous = -B omega (B in N m s/rad), none")
+        sp._fields_option("--field")  # choices, default and help: neuroelbow.fields', filled in on use
         sp.add_argument("--cocontraction", type=number,
                         help="co-contraction in %%MVC (default: controller.cocontraction_pct_mvc = 2)")
         sp.add_argument("--feedback", type=on_off, help="delayed feedback on|off (default: controller.feedback = on)")
@@ -133,8 +141,7 @@ def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
 
     flex = sub.add_parser("flex", help="slow elbow flexion at constant target speed")
     flex.add_argument("--speed", default=5.0, type=number, help="target speed in deg/s (default 5)")
-    flex.add_argument("--resistance", default=0.0, type=number,
-                      help="field level: N m (constant) or N m s/rad (viscous)")
+    flex._fields_option("--resistance", role="level", default=0.0, type=number, help="the field's level")
     flex.add_argument("--plot", help="write the mean spectra of speed and acceleration over the CV window as PNG here")
     flex_common(flex)
     rrd_opts(flex)
@@ -142,8 +149,8 @@ def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
 
     sweep = sub.add_parser("sweep", help="slow flexion over speeds x resistances")
     sweep.add_argument("--speeds", default=[5.0, 10.0], type=float_list, help="target speeds in deg/s (default 5,10)")
-    sweep.add_argument("--resistances", default=[0.0, 0.5, 1.0, 2.0, 4.0], type=float_list,
-                       help="field levels (default 0,0.5,1,2,4)")
+    sweep._fields_option("--resistances", role="level", default=[0.0, 0.5, 1.0, 2.0, 4.0], type=float_list,
+                         help="field levels (default 0,0.5,1,2,4)")
     sweep.add_argument("--plot", help="write CV of speed vs resistance as PNG here")
     sweep.add_argument("--spectra-plot", help="write each condition's mean spectra of speed and acceleration "
                                               "over the CV window as PNG here")

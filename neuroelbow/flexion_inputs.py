@@ -22,7 +22,7 @@ def _plan_forces(params, plant, plan: FlexionPlan, field: Field):
     ctl = params.controller
     theta, w, a = plan.sample(plant.dt)
     _, _, fmax_static = inverse_table(params, plant)
-    tau = (plant.inertia_kg_m2 * a + plant.damping_nms * w - field.torque(w) - plant.gravity_torque_nm(theta)
+    tau = (plant.inertia_kg_m2 * a + plant.damping_nms * w - field.torque_along(theta, w, plan.start_deg) - plant.gravity_torque_nm(theta)
            - plant.spring_torque_nm(theta))
     f_cc = ctl.cocontraction_pct_mvc / 100.0 * fmax_static
     load = _muscle_forces(plant, tau, 0.0).sum(axis=-1)  # the agonist's force above co-contraction
@@ -53,7 +53,7 @@ def build_inputs(params, plant, plan: FlexionPlan, field: Field, *, ext_torque=N
     plan_e, ff_info = np.zeros((2, 0)), {}
     if ctl.feedforward == "dynamic":
         # the joint's damping besides the muscles': passive, and the field's at the planned speed
-        b_ext = plant.damping_nms + field.damping_nms_per_rad(w)
+        b_ext = plant.damping_nms + field.damping_along(theta, w, plan.start_deg)
         plan_e, ff_info = _dynamic_plan(params, plant, theta, w, tau, cc, b_ext)
     control = K.ControlIn(  # K.conform (below) casts the scalars to their declared types
         kind=K.CTRL_MOVEMENT, plan_angle=theta, plan_speed=w, plan_torque=tau,
@@ -61,7 +61,7 @@ def build_inputs(params, plant, plan: FlexionPlan, field: Field, *, ext_torque=N
         kp=ctl.kp_nm_per_rad, kd=ctl.kd_nms_per_rad, f_cc=f_cc, plan_cc=plan_cc, plan_gain=plan_gain,
         delay_steps=round(ctl.delay_s / plant.dt), feedback=ctl.feedback,
         inv_table=table, inv_l0=grid[0], inv_dl=grid[1], inv_df=grid[2],
-        field_kind=FIELDS[field.kind], field_level=field.level, field_omega0=math.radians(field.omega0_deg_s),
+        field_kind=FIELDS[field.kind], field_level=field.level, field_const=field.constant(plan.start_deg),
         plan_e=plan_e)
     f0, l0 = _muscle_forces(plant, tau[0], cc[0]), _lmtc(params, plant, theta[0])
     e_init = np.array([K.interp_excitation(f0[m], l0[m], table, *grid) for m in range(2)])

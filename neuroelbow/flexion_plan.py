@@ -9,13 +9,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import kernels as K
+from .fields import FIELD_KINDS
 from .params import ParameterError, bad_value
 from .plant import ANGLE_TOL_RAD, Plant
 
 
-# field name -> the kernel's FIELD_* code (its torque: kernels.field_torque, twin Field.torque)
-FIELDS = {"load": K.FIELD_LOAD, "coulomb": K.FIELD_COULOMB, "viscous": K.FIELD_VISCOUS, "none": K.FIELD_NONE}
+# field name -> the kernel's FIELD_* code, in the command line's order (the kinds:
+# neuroelbow.fields, one class each; their compiled torques: neuroelbow.control_kernels)
+FIELDS = {name: kind.code for name, kind in FIELD_KINDS.items()}
 # the default field: a pure torque, which adds no impedance of its own (see Field)
 DEFAULT_FIELD = "load"
 # names an earlier version used, for a one-line error that says what they became
@@ -124,7 +125,9 @@ class FlexionPlan:
 
 @dataclass(frozen=True)
 class Field:
-    """Resistive torque applied in MuJoCo (qfrc_applied), as an exoskeleton would.
+    """Resistive torque applied in MuJoCo (qfrc_applied), as an exoskeleton would:
+    a kind (a name in FIELDS) and its level (the inputs' ``resistance_nm``, in the
+    kind's unit).  The kinds (neuroelbow.fields):
 
     * ``load``: -level N m at every speed, like a weight on a pulley that opposes
       flexion.  A pure torque: it adds no stiffness or damping to the joint (its
@@ -138,6 +141,9 @@ class Field:
       speed toward 0.
     * ``viscous``: -level omega (level in N m s/rad): adds level to the joint's
       damping at every speed.
+    * ``elastic``: -level (theta - theta0) (level in N m/rad), theta0 the plan's
+      start angle: a spring relaxed at the start posture, adding level to the
+      joint's stiffness.
     * ``none``: no field.
     """
 
@@ -161,21 +167,37 @@ class Field:
                 and self.omega0_deg_s > 0):
             raise bad_value("field_omega0_deg_s", self.omega0_deg_s, "must be > 0")
 
+    @property
+    def spec(self):
+        """The kind (a neuroelbow.fields.FieldKind)."""
+        return FIELD_KINDS[self.kind]
+
+    def constant(self, start_deg: float) -> float:
+        """The kind's constant (SI) for a plan that starts at start_deg (deg): the
+        compiled torque's ``const`` (coulomb: omega0 in rad/s; elastic: theta0 in rad)."""
+        return self.spec.constant(self.omega0_deg_s, start_deg)
+
+    def _angle_free(self, what):
+        if self.spec.needs_angle:
+            raise ParameterError(f"a {self.kind} field's {what} depends on the joint angle: use "
+                                 f"Field.torque_along / damping_along with the plan's start angle")
+
     def torque(self, omega: np.ndarray) -> np.ndarray:
-        """The field's torque (N m) at joint speeds omega (rad/s): kernels.field_torque's twin."""
-        omega = np.asarray(omega, float)
-        if self.kind == "load":
-            return np.full_like(omega, -self.level)
-        if self.kind == "coulomb":
-            return -self.level * np.tanh(omega / math.radians(self.omega0_deg_s))
-        if self.kind == "viscous":
-            return -self.level * omega
-        return np.zeros_like(omega)
+        """The torque (N m) at joint speeds omega (rad/s) of a field that depends on
+        speed alone (all kinds but elastic): control_kernels.field_torque_of's twin."""
+        self._angle_free("torque")
+        return self.torque_along(0.0, omega, 0.0)
 
     def damping_nms_per_rad(self, omega) -> np.ndarray:
         """What the field adds to the joint's damping at speeds omega (rad/s): -d torque / d omega."""
-        omega = np.asarray(omega, float)
-        if self.kind == "coulomb":
-            w0 = math.radians(self.omega0_deg_s)
-            return self.level / w0 / np.cosh(omega / w0) ** 2
-        return np.full_like(omega, self.level if self.kind == "viscous" else 0.0)
+        self._angle_free("damping")
+        return self.damping_along(0.0, omega, 0.0)
+
+    def torque_along(self, theta, omega, start_deg: float) -> np.ndarray:
+        """The torque (N m) at joint angles theta (rad) and speeds omega (rad/s), for a
+        plan that starts at start_deg (deg)."""
+        return self.spec.torque(self.level, self.constant(start_deg), theta, omega)
+
+    def damping_along(self, theta, omega, start_deg: float) -> np.ndarray:
+        """-d torque / d omega (N m s/rad) at theta (rad), omega (rad/s), for a plan from start_deg."""
+        return self.spec.damping(self.level, self.constant(start_deg), theta, omega)

@@ -52,11 +52,9 @@ CHANNELS = ("flexor_force_n", "extensor_force_n", "flexor_excitation", "extensor
             "angle_rad", "velocity_rad_s", "joint_torque_nm", "holding_torque_nm",
             "resistive_torque_nm")
 
-# --- controller kinds and field kinds ---------------------------------------------------
-CTRL_CONSTANT, CTRL_MOVEMENT = 0, 1
-FIELD_NONE, FIELD_COULOMB, FIELD_VISCOUS, FIELD_LOAD = 0, 1, 2, 3
-CTRL_KINDS = (CTRL_CONSTANT, CTRL_MOVEMENT)  # those simulate() has a branch for
-FIELD_KINDS = (FIELD_NONE, FIELD_COULOMB, FIELD_VISCOUS, FIELD_LOAD)  # those field_torque() has
+# --- controller kinds and field kinds: defined beside their compiled functions ----------
+from .control_kernels import (CTRL_CONSTANT, CTRL_KINDS, CTRL_MOVEMENT, FIELD_COULOMB,  # noqa: E402,F401
+                              FIELD_ELASTIC, FIELD_KINDS, FIELD_LOAD, FIELD_NONE, FIELD_VISCOUS)
 
 # --- error codes reported by simulate(), and the columns of its error table -------------
 ERR_NONE, ERR_NONFINITE, ERR_RANGE, ERR_RESET = 0, 1, 2, 3
@@ -216,8 +214,8 @@ class ControlIn(NamedTuple):
     plan_e: np.ndarray = _NO_PLAN_M
     # the resistive field (any controller), torque in field_torque
     field_kind: int = FIELD_NONE  # FIELD_*
-    field_level: float = 0.0  # N m (load, coulomb) or N m s/rad (viscous)
-    field_omega0: float = 1.0  # rad/s: the coulomb field's smoothing speed
+    field_level: float = 0.0  # N m (load, coulomb), N m s/rad (viscous), N m/rad (elastic)
+    field_const: float = 1.0  # the kind's constant (SI): coulomb omega0 (rad/s), elastic theta0 (rad)
     # several conditions in one batch (neuroelbow.study; empty = one condition, the
     # fields above): condition c's plan rows are plan_*[cond_off[c]:cond_off[c] +
     # cond_nsteps[c]] (plans concatenated), trial i runs condition trial_cond[i]
@@ -227,7 +225,7 @@ class ControlIn(NamedTuple):
     cond_nsteps: np.ndarray = _NO_INDEX  # (C,) int64 steps of each condition's run
     cond_field_kind: np.ndarray = _NO_INDEX  # (C,) int64 FIELD_*
     cond_field_level: np.ndarray = _NO_PLAN  # (C,) N m or N m s/rad
-    cond_field_omega0: np.ndarray = _NO_PLAN  # (C,) rad/s
+    cond_field_const: np.ndarray = _NO_PLAN  # (C,) the kinds' constants (SI)
 
 
 class Outputs(NamedTuple):

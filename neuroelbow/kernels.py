@@ -31,21 +31,14 @@ specialisation.  One rule in parallel kernels: bind every array the prange body
 called, non-inlined @jit function; numba silently drops writes made through a
 named tuple's field inside a parallel loop (numba#5872, numba#7135).
 
-Adding a resistive-field type: a ``FIELD_*`` code here, listed in FIELD_KINDS,
-and its torque in :func:`field_torque_of` (the kernel branch); in
-:mod:`neuroelbow.movement`, its name in ``FIELDS`` and the same torque in
-``Field.torque`` (the plan's feed-forward compensates it).  A field needing a
-constant besides level and omega0 adds a ``ControlIn`` field (with a default)
-here and sets it in ``movement.build_inputs``.
-
-Adding a control law: a ``CTRL_*`` code, listed in CTRL_KINDS; its constants as
-``ControlIn`` fields *with defaults* (so other controllers, and the isometric
-runs, need not name them); its branch in :func:`simulate` (``elif control.kind ==
-CTRL_X:``, which sets the excitations ``e``).  Then the module that plans it (as
-:mod:`neuroelbow.movement` does for CTRL_MOVEMENT) builds ``ControlIn(kind=CTRL_X,
-...)`` into ``engine.MovementInputs.control``.  :func:`neuroelbow.engine.run` passes
-the controller through without reading its fields (only ``delay_steps``, to size
-the delay lines).
+The controller and the resistive field are components: the loop calls
+``control_kernels.control_excitations`` (one function per ``CTRL_*`` kind) for the
+excitations and ``control_kernels.field_torque_of`` (one function per ``FIELD_*``
+kind) for the field's torque; their Python sides are :mod:`neuroelbow.fields` and
+the module that plans a controller (:mod:`neuroelbow.flexion_inputs` for
+CTRL_MOVEMENT).  How to add a field: docs/design.md#adding-a-resistive-field.  A
+control law's constants are ``ControlIn`` fields *with defaults* (so other
+controllers, and the isometric runs, need not name them).
 
 Several conditions in one batch (:mod:`neuroelbow.study`): ``ControlIn.trial_cond``
 gives each trial its condition, whose plan rows start at ``cond_off`` in the
@@ -72,14 +65,18 @@ from .kernel_inputs import *  # noqa: F401,F403
 
 # the compiled motor units, re-exported (K.muscles_step_trial, K.force_velocity, ...)
 from .muscle_kernels import *  # noqa: E402,F401,F403
+# the controllers' and the fields' compiled step functions (K.interp_excitation, K.FIELD_*, ...)
+from .control_kernels import *  # noqa: E402,F401,F403
+from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 
 # numba's cache checks only this file: the files whose values the compiled code below
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
     "jit.py": "138ca885df748b2887aa4b850986dae8f7ef85c599a0542b6867c888685442df",
-    "kernel_inputs.py": "b9bf83a2dacfe2ff44b9b0b98123f1b65da8c0fbedae5ae2529edd41634c045c",
-    "muscle_kernels.py": "8176a9b1c38dad1b8a4bc9f7b6c2fd02a65f763bd48d27de0d5fca9cd1de1df6",
+    "kernel_inputs.py": "d066a35d1a80ebba3dcd881d37b499c0d64ac2f9e7313040ba71503b33a64d5e",
+    "muscle_kernels.py": "ef5e6bc63df709cd9ca6b3f4bbf0c9405b8019d83201a7a7678705c383f8be0b",
+    "control_kernels.py": "fb6785ed8e1c7fd347c8709c2bbd394e1ce8d04de926299e51dc015a5d3a64a5",
 }
 
 
@@ -116,53 +113,6 @@ def _f64_ptr(typingctx, addr):
 
 # columns of the per-trial address table
 A_DATA, A_QPOS, A_QVEL, A_CTRL, A_QFRC_APPLIED, A_SENSOR, A_QFRC_CONSTRAINT, NADDR = range(8)
-
-
-@jit
-def interp_excitation(force, lmtc, table, l0, dl, df):
-    """Excitation giving mean force `force` (N) at musculotendon length lmtc (m), by
-    bilinear interpolation in table (NL, NF): rows are lengths l0 + i dl, columns
-    forces j df (the inverse static force-excitation relation)."""
-    nl, nf = table.shape
-    x = (lmtc - l0) / dl
-    x = min(max(x, 0.0), nl - 1.000001)
-    i = int(x)
-    fx = x - i
-    y = force / df
-    y = min(max(y, 0.0), nf - 1.000001)
-    j = int(y)
-    fy = y - j
-    a = table[i, j] * (1 - fy) + table[i, j + 1] * fy
-    b = table[i + 1, j] * (1 - fy) + table[i + 1, j + 1] * fy
-    return a * (1 - fx) + b * fx
-
-
-@jit
-def interp_excitation_many(force, lmtc, table, l0, dl, df):
-    """interp_excitation over flat arrays force (N) and lmtc (m), of one length."""
-    out = np.empty(force.shape[0])
-    for j in range(force.shape[0]):
-        out[j] = interp_excitation(force[j], lmtc[j], table, l0, dl, df)
-    return out
-
-
-@ijit
-def field_torque(control, om):
-    """The resistive field's torque (N m) at joint speed om (rad/s); movement.Field
-    is its NumPy twin (the plan's feed-forward compensates it)."""
-    return field_torque_of(control.field_kind, control.field_level, control.field_omega0, om)
-
-
-@ijit
-def field_torque_of(kind, level, omega0, om):
-    """field_torque for a field given by its kind, level and omega0 (one condition's)."""
-    if kind == FIELD_LOAD:
-        return -level
-    elif kind == FIELD_COULOMB:
-        return -level * math.tanh(om / omega0)
-    elif kind == FIELD_VISCOUS:
-        return -level * om
-    return 0.0
 
 
 @pjit
@@ -207,7 +157,6 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
         lm = np.empty(nm)
         vm = np.empty(nm)
         force = np.empty(nm)
-        ndelay = buf_th.shape[1]
         if err[i, E_CODE] != ERR_NONE:
             continue
         # the trial's condition (several in one batch), else the one plan and field
@@ -221,57 +170,19 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
             om = qvel[0]
             lm[0] = plant.lmtc_ref - plant.r_flex * (th - plant.theta_ref)
             lm[1] = plant.lmtc_ref + plant.r_ext * (th - plant.theta_ref)
-            # --- the controller: one branch per CTRL_* kind, each sets e ---------------
-            if control.kind == CTRL_CONSTANT:
-                for m in range(nm):
-                    e[m] = control.e0[i, m]
-            elif control.kind == CTRL_MOVEMENT:
-                # feed-forward torque plus optional delayed PD feedback on angle and
-                # speed error, split into flexor/extensor forces above a
-                # co-contraction force, each mapped to excitation through the inverse
-                # static relation (docs/model.md §5; built by movement.build_inputs).
-                slot = k % ndelay
-                buf_th[i, slot] = th
-                buf_om[i, slot] = om
-                tau = control.plan_torque[off + k]
-                if control.feedback and k >= ndelay - 1:
-                    kd_ = off + k - (ndelay - 1)
-                    old = (k + 1) % ndelay
-                    gain = control.plan_gain[off + k] if control.plan_gain.size else 1.0
-                    tau += gain * (control.kp * (control.plan_angle[kd_] - buf_th[i, old])
-                                   + control.kd * (control.plan_speed[kd_] - buf_om[i, old]))
-                f_cc = control.plan_cc[off + k] if control.plan_cc.size else control.f_cc
-                ff = f_cc + (tau / plant.r_flex if tau > 0.0 else 0.0)
-                fe = f_cc + (-tau / plant.r_ext if tau < 0.0 else 0.0)
-                tp = control.plan_torque[off + k]
-                if control.plan_e.shape[1] and tau == tp:
-                    # the dynamic feed-forward alone (feedback off, or adding nothing yet)
-                    e[0] = control.plan_e[0, off + k]
-                    e[1] = control.plan_e[1, off + k]
-                else:
-                    e[0] = interp_excitation(ff, lm[0], control.inv_table, control.inv_l0, control.inv_dl,
-                                             control.inv_df)
-                    e[1] = interp_excitation(fe, lm[1], control.inv_table, control.inv_l0, control.inv_dl,
-                                             control.inv_df)
-                    if control.plan_e.shape[1]:
-                        # the dynamic feed-forward plus what feedback changes: the table's
-                        # excitation at plan + feedback force less that at the plan's force
-                        fpf = f_cc + (tp / plant.r_flex if tp > 0.0 else 0.0)
-                        fpe = f_cc + (-tp / plant.r_ext if tp < 0.0 else 0.0)
-                        e[0] = min(max(control.plan_e[0, off + k] + (e[0] - interp_excitation(
-                            fpf, lm[0], control.inv_table, control.inv_l0, control.inv_dl, control.inv_df)), 0.0), 100.0)
-                        e[1] = min(max(control.plan_e[1, off + k] + (e[1] - interp_excitation(
-                            fpe, lm[1], control.inv_table, control.inv_l0, control.inv_dl, control.inv_df)), 0.0), 100.0)
+            # --- the controller (control_kernels: one function per CTRL_* kind) sets e
+            control_excitations(i, k, off, th, om, lm, plant.r_flex, plant.r_ext, control, buf_th[i], buf_om[i], e)
             vm[0] = -plant.r_flex * om  # dl_mtc/dt over the step, at the step's joint speed
             vm[1] = plant.r_ext * om
             if use_ci:  # the common synaptic input (docs/model.md D12-1): e becomes what the units receive
                 apply_common_input(i, k, e, muscles.keys, ci, muscles.mp)
             muscles_step_trial(i, t, dt, e, lm, vm, muscles, state, force)
+            # --- the resistive field (control_kernels: one function per FIELD_* kind)
             if multi:
                 tres = field_torque_of(control.cond_field_kind[cnd], control.cond_field_level[cnd],
-                                       control.cond_field_omega0[cnd], om)
+                                       control.cond_field_const[cnd], th, om)
             else:
-                tres = field_torque(control, om)
+                tres = field_torque_of(control.field_kind, control.field_level, control.field_const, th, om)
             ctrl[0] = force[0]
             ctrl[1] = force[1]
             qfrc[0] = tres + (control.plan_ext[off + k] if control.plan_ext.size else 0.0)

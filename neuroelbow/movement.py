@@ -11,9 +11,9 @@ The controller stands for the nervous system:
 :func:`build_inputs` hands the compiled loop a ``kernels.ControlIn`` of kind
 CTRL_MOVEMENT: the plan (plan_angle, plan_speed, plan_torque), the constants (kp,
 kd, f_cc, delay_steps, feedback), the inverse table and its grid, and the field
-(field_kind from ``FIELDS``, field_level, field_omega0).  The kernel's branch for
-it is in ``kernels.simulate``; the field's torque in ``kernels.field_torque``, whose
-twin is ``Field.torque`` (kernels' module docstring: adding a field or a law).
+(field_kind from ``FIELDS``, field_level, field_const).  The controller's and the
+field's compiled functions are in :mod:`neuroelbow.control_kernels`; each field
+kind's twin is its class in :mod:`neuroelbow.fields` (docs/design.md#adding-a-resistive-field).
 
 This module runs one flexion condition (:func:`run_flexion`); its parts live along
 their seams, and their public names are re-exported here:

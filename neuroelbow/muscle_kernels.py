@@ -31,7 +31,7 @@ from .kernel_inputs import *  # noqa: F401,F403
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
     "jit.py": "138ca885df748b2887aa4b850986dae8f7ef85c599a0542b6867c888685442df",
-    "kernel_inputs.py": "b9bf83a2dacfe2ff44b9b0b98123f1b65da8c0fbedae5ae2529edd41634c045c",
+    "kernel_inputs.py": "d066a35d1a80ebba3dcd881d37b499c0d64ac2f9e7313040ba71503b33a64d5e",
 }
 
 

@@ -208,7 +208,7 @@ def _flex_chunk(study, trials, params, plant, js, windows=False):
         trial_cond=np.array([idx[c] for c, _ in trials], dtype=np.int64), cond_off=off, cond_nsteps=ns,
         cond_field_kind=np.array([mv.control.field_kind for mv, *_ in parts], dtype=np.int64),
         cond_field_level=np.array([mv.control.field_level for mv, *_ in parts], float),
-        cond_field_omega0=np.array([mv.control.field_omega0 for mv, *_ in parts], float))
+        cond_field_const=np.array([mv.control.field_const for mv, *_ in parts], float))
     e_init = np.stack([parts[idx[c]][0].e_init for c, _ in trials])
     mv = engine.MovementInputs(control=K.conform(control), theta0_rad=parts[0][0].theta0_rad, e_init=e_init)
     keys = engine.trial_keys(study["seed"], engine.STREAM_FLEX, js, 2, params.pool.n_units)

@@ -32,11 +32,12 @@ LAYERS = [
     {"neuroelbow.feedforward", "neuroelbow.flexion_plan", "neuroelbow.isometric", "neuroelbow.cluster",
      "neuroelbow.reference"},
     # the engine: the compiled loop, the plant, the pools
-    {"neuroelbow.engine", "neuroelbow.impedance"},
+    {"neuroelbow.engine", "neuroelbow.impedance", "neuroelbow.fields"},
     {"neuroelbow.plant"},
     {"neuroelbow.kernels"},
     {"neuroelbow.muscle_kernels"},
     {"neuroelbow.kernel_inputs"},
+    {"neuroelbow.control_kernels"},
     {"neuroelbow.pool", "neuroelbow.paramsets", "neuroelbow.jit"},
     # leaves: parameters, plain measures, files, terminal tables, progress, the version
     {"neuroelbow.registry"},

@@ -81,7 +81,7 @@ def _controller_twin(params, plant, mv, keys, nsteps, delay_error=0):
     cin = mv.control
     kp, kd, f_cc, feedback = cin.kp, cin.kd, cin.f_cc, cin.feedback
     delay = cin.delay_steps + delay_error
-    kind, level, omega0 = cin.field_kind, cin.field_level, cin.field_omega0
+    kind, level, const = cin.field_kind, cin.field_level, cin.field_const
     grid = (cin.inv_l0, cin.inv_dl, cin.inv_df)
     out = np.zeros((T, K.NCHANNEL, nsteps))
     for i in range(T):
@@ -115,10 +115,12 @@ def _controller_twin(params, plant, mv, keys, nsteps, delay_error=0):
             force = [sum(fse[m].tolist()) for m in range(2)]
             if kind == K.FIELD_LOAD:
                 tres = -level
-            elif kind == K.FIELD_COULOMB:
-                tres = -level * math.tanh(om / omega0)
-            elif kind == K.FIELD_VISCOUS:
+            elif kind == K.FIELD_COULOMB:  # -R tanh(omega / omega0)
+                tres = -level * math.tanh(om / const)
+            elif kind == K.FIELD_VISCOUS:  # -B omega
                 tres = -level * om
+            elif kind == K.FIELD_ELASTIC:  # -K (theta - theta0)
+                tres = -level * (th - const)
             else:
                 tres = 0.0
             d.ctrl[:] = force
