@@ -1,4 +1,4 @@
-"""The controller's feed-forward (docs/model.md §6): the inverse static
+"""The controller's feed-forward (docs/model.md#feed-forward): the inverse static
 force-excitation table, the internal model (the noise-free muscles along the plan),
 the iterative learning of a plan's excitations and the co-contraction schedule, and
 the memo of learned plans."""
@@ -195,7 +195,7 @@ def _learn_excitation(params, plant, theta, w, f_need, *, lead_s=FF_LEAD_S, gain
     return E, F, {"iterations": iterations, "residual_force_error_n": err}
 
 
-# The co-contraction schedule (cocontraction_schedule; docs/model.md §6.3.2).  The
+# The co-contraction schedule (cocontraction_schedule; docs/model.md#cocontraction-schedule).  The
 # levels: FF_CC_LEVELS evenly over +-controller.cocontraction_span_pct of the
 # co-contraction (9 over +-10 %: steps of 2.5 %, ~1 N at the default 39 N, finer than
 # the ~1.6 N rate-coded range between two recruitment steps there).  A level is chosen

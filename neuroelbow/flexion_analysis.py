@@ -1,6 +1,6 @@
 """A flexion condition's analyses beyond its trials: the variance attribution (the same
 seeds without each noise source), the impedance probe and its damping decomposition
-(docs/model.md §9.3)."""
+(docs/model.md#damping-decomposition)."""
 
 from __future__ import annotations
 
@@ -199,7 +199,7 @@ def _torque_sources(params, plant, probe: _Probe):
 
 def damping_decomposition(params, plant, plan, field, window_s) -> dict:
     """Where the joint's damping comes from, in the noise-free twin of one condition
-    (docs/model.md §9.3): {part: N m s/rad for part in DAMPING_PARTS, "total",
+    (docs/model.md#damping-decomposition): {part: N m s/rad for part in DAMPING_PARTS, "total",
     "sum_of_parts", "linearity", "stiffness_nm_per_rad": {part: N m/rad, "total"},
     "method"}.  (impedance_and_damping gives it with impedance() from the same runs.)
 

@@ -1,4 +1,4 @@
-"""What a flexion trial is measured by (docs/model.md §8): the CV and SD of speed over
+"""What a flexion trial is measured by (docs/model.md#measures): the CV and SD of speed over
 the window, the spectra's band powers, peaks, smoothness, forces and active units;
 the speed windows and the condition's ensemble measures."""
 

@@ -1,5 +1,5 @@
-"""The slow flexion's plan and resistive fields (docs/model.md §5): FlexionPlan (hold,
-minimum-jerk ramps, constant speed, hold) and Field (the torque the field adds, and
+"""The slow flexion's plan and resistive fields (docs/model.md#planned-movement,
+docs/model.md#resistive-fields): FlexionPlan (hold, minimum-jerk ramps, constant speed, hold) and Field (the torque the field adds, and
 its twin of kernels.field_torque)."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The paper's isometric experiment (Fig. 3; docs/model.md §4).
+"""The paper's isometric experiment (Fig. 3; docs/model.md#isometric-protocol).
 
 The joint is held by MuJoCo's `hold` constraint at l_mtc = 0.312 m, the antagonist
 at rest.  For each level, N independent trials of T seconds at constant E; the
@@ -9,7 +9,8 @@ first `discard_s` are dropped.  Per trial: mean, SD and CV of the flexor force
 Every level also reports the CV of the force above the resting baseline (the same
 trials' force at E = 0, which a dynamometer zeroed at rest subtracts), and the CV
 is computed over the whole kept window (the paper) or over linearly detrended 1-s
-segments (Moritz et al. 2005), IsometricProtocol.cv_method (docs/model.md D12-3, D12-4).
+segments (Moritz et al. 2005), IsometricProtocol.cv_method (docs/model.md#decision-resting-baseline,
+docs/model.md#decision-cv-method).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ class CalibrationError(ParameterError):
 MVC_EXCITATION = 100.0
 
 # Moritz et al. 2005 (first dorsal interosseous), CV of force (%) vs %MVC, read from
-# their figure (docs/model.md §4).
+# their figure (docs/model.md#comparison-data).
 MORITZ_2005_CV = {2: 4.9, 5: 2.6, 15: 1.4, 30: 1.5, 50: 1.75, 70: 1.4, 85: 1.2, 95: 1.1}
 
 
@@ -183,7 +184,7 @@ def resting_force_pct(params: ModelParams, mvc_n: float) -> float:
 # a target inside one motor unit's recruitment step (the force jumps across it as E
 # crosses the unit's threshold: the unit starts at min_rate_pps) cannot be met to
 # rtol; the nearest level reached is kept if it is within this fraction of the
-# target (docs/model.md D12-6: 60 units put a 0.9 %MVC step at 30 %MVC, 3 % of it)
+# target (docs/model.md#decision-target-in-recruitment-step: 60 units put a 0.9 %MVC step at 30 %MVC, 3 % of it)
 STEP_RTOL = 0.05
 
 

@@ -30,7 +30,7 @@ from .pool import peak_forces, recruitment_thresholds, tendon_stiffness
 # the muscles, the excitation's upper bound) and the drive-dependent ISI CV
 (P_CI_SD, P_CI_B0, P_CI_B1, P_CI_B2, P_CI_A1, P_CI_A2, P_CI_RHO, P_EMAX,
  P_CV_MODEL, P_CV_FLOOR, P_CV_EXCESS, P_CV_DECAY) = range(19, 31)
-# the resting units' floor (muscle.resting_active_state, docs/model.md §9.1): a unit
+# the resting units' floor (muscle.resting_active_state, docs/model.md#resting-active-state): a unit
 # whose active state is at or below mp[P_QREST] holds no force and its CE follows
 # l_mtc with the tendon at its slack length; -1 (never: q >= q0 > 0) for "q0", the paper
 (P_QREST, NPARAM) = range(31, 33)

@@ -78,8 +78,8 @@ from .muscle_kernels import *  # noqa: E402,F401,F403
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
     "jit.py": "138ca885df748b2887aa4b850986dae8f7ef85c599a0542b6867c888685442df",
-    "kernel_inputs.py": "b9bf83a2dacfe2ff44b9b0b98123f1b65da8c0fbedae5ae2529edd41634c045c",
-    "muscle_kernels.py": "8176a9b1c38dad1b8a4bc9f7b6c2fd02a65f763bd48d27de0d5fca9cd1de1df6",
+    "kernel_inputs.py": "81ce621eaa88bce2fa4f3142156ae15248b947f9d35b6998bcc0003d31c1875c",
+    "muscle_kernels.py": "033323806c1bde6c0f693366f38a03eccc407317d375afd1d785a9a82bc19c8e",
 }
 
 
@@ -229,7 +229,7 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
                 # feed-forward torque plus optional delayed PD feedback on angle and
                 # speed error, split into flexor/extensor forces above a
                 # co-contraction force, each mapped to excitation through the inverse
-                # static relation (docs/model.md §5; built by movement.build_inputs).
+                # static relation (docs/model.md#feed-forward; built by movement.build_inputs).
                 slot = k % ndelay
                 buf_th[i, slot] = th
                 buf_om[i, slot] = om
@@ -264,7 +264,8 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
                             fpe, lm[1], control.inv_table, control.inv_l0, control.inv_dl, control.inv_df)), 0.0), 100.0)
             vm[0] = -plant.r_flex * om  # dl_mtc/dt over the step, at the step's joint speed
             vm[1] = plant.r_ext * om
-            if use_ci:  # the common synaptic input (docs/model.md D12-1): e becomes what the units receive
+            # the common synaptic input (docs/model.md#decision-common-synaptic-input): e becomes what the units receive
+            if use_ci:
                 apply_common_input(i, k, e, muscles.keys, ci, muscles.mp)
             muscles_step_trial(i, t, dt, e, lm, vm, muscles, state, force)
             if multi:

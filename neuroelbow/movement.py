@@ -1,4 +1,4 @@
-"""Slow flexion under muscle control (docs/model.md §5): plan, controller, fields, measures.
+"""Slow flexion under muscle control (docs/model.md#movement): plan, controller, fields, measures.
 
 The controller stands for the nervous system:
 (a) feed-forward: an inverse model turns the torque the plan needs (inertia x planned

@@ -31,7 +31,7 @@ from .kernel_inputs import *  # noqa: F401,F403
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
     "jit.py": "138ca885df748b2887aa4b850986dae8f7ef85c599a0542b6867c888685442df",
-    "kernel_inputs.py": "b9bf83a2dacfe2ff44b9b0b98123f1b65da8c0fbedae5ae2529edd41634c045c",
+    "kernel_inputs.py": "81ce621eaa88bce2fa4f3142156ae15248b947f9d35b6998bcc0003d31c1875c",
 }
 
 
@@ -90,7 +90,7 @@ def common_pair(key, k):
     IDX_COMMON + 2k + 1 of stream key (muscle 0's first unit's).  Uniform rather
     than normal: the 2.5 Hz low-pass sums ~10^2 of them per correlation time, so its
     output is Gaussian to an excess kurtosis of -1.2 sum h^4 / (sum h^2)^2 ~ -0.01
-    (docs/model.md D12-1), at a fraction of Box-Muller's cost."""
+    (docs/model.md#decision-common-synaptic-input), at a fraction of Box-Muller's cost."""
     u1 = uniform01(key, IDX_COMMON + _TWO * k)
     u2 = uniform01(key, IDX_COMMON + _TWO * k + _ONE)
     return _SQRT12 * (u1 - 0.5), _SQRT12 * (u2 - 0.5)
@@ -151,7 +151,7 @@ def phase_uniform(key, counter):
 
 
 # ========================================================================================
-# The Hill-type unit (docs/model.md §3)
+# The Hill-type unit (docs/model.md#motor-unit)
 # ========================================================================================
 @ijit
 def force_length(lce, mp):
@@ -175,9 +175,9 @@ def force_velocity(f, q, fiso, lce, mp):
     """(v, num, den): the CE velocity v = dlce/dt (m/s, negative = shortening) at
     normalised force f = F_ce / (q Fmax), and its slope dv/df = num / den (num,
     den > 0; m/s per unit of f), analytic on the branch that v is taken from
-    (paper eqs. 5-6 as restated in docs/model.md §3.6).
+    (paper eqs. 5-6 as restated in docs/model.md#force-velocity).
 
-    Eccentric branch: we implement docs/model.md's reading (§3.6) of the paper's eq. 6, with the
+    Eccentric branch: we implement docs/model.md#decision-eccentric-reading of the paper's eq. 6, with the
     lce_opt factor the printed formula omits and the denominator
     sigma (F_isom + v_shape), so both branches are in m/s, meet at v = 0, and the
     eccentric slope df/dv at v = 0 is sigma times the concentric one.  Beyond
@@ -200,7 +200,7 @@ def force_velocity(f, q, fiso, lce, mp):
     phi = mp[P_FLIN]
     vscale = min(1.0, 3.333 * q) * mp[P_BREL]
     vshape = mp[P_AREL] * fiso if lce >= lopt else mp[P_AREL]
-    # §3.6's formulas over common denominators, so that v and its slope take one
+    # docs/model.md#force-velocity's formulas over common denominators, so that v and its slope take one
     # division each on either branch.  Concentric: (F_isom + v_shape) / (f + v_shape) - 1
     # = (F_isom - f) / (f + v_shape).  Eccentric, with a = (1 - F_ecc) F_isom = F_isom + p2,
     # e = min(f, f_lin) + p2 and c = vscale / (sigma (F_isom + v_shape)):  p1 = -c a^2,
@@ -225,7 +225,7 @@ def force_velocity(f, q, fiso, lce, mp):
 @ijit
 def ce_velocity(f, q, fiso, lce, mp):
     """CE velocity dlce/dt in m/s (negative = shortening) given normalised force
-    f = F_ce / (q Fmax): force_velocity's v (docs/model.md §3.6)."""
+    f = F_ce / (q Fmax): force_velocity's v (docs/model.md#force-velocity)."""
     return force_velocity(f, q, fiso, lce, mp)[0]
 
 
@@ -238,7 +238,7 @@ def ce_velocity_slope(f, q, fiso, lce, mp):
 
 @ijit
 def ce_update(lce, v, zn, zd, dt, vmtc):
-    """The CE length after one step (docs/model.md §7.2):
+    """The CE length after one step (docs/model.md#step-accuracy):
 
         lce + dt (v + w vmtc) / D,   D = (1 + z + z^2) / (1 + z),   w = D - 1.
 
@@ -282,9 +282,9 @@ def ce_update(lce, v, zn, zd, dt, vmtc):
 
 @ijit
 def apply_common_input(i, k, e, keys, ci, mp):
-    """Trial i's excitations e (M,) with the common input for step k (docs/model.md
-    D12-1), in place: each muscle's filter (biquad_step, written out on ci's
-    elements) advances by one white sample, and e[m] = clip(E_m (1 + sd y_m), 0,
+    """Trial i's excitations e (M,) with the common input for step k
+    (docs/model.md#decision-common-synaptic-input), in place: each muscle's filter (biquad_step,
+    written out on ci's elements) advances by one white sample, and e[m] = clip(E_m (1 + sd y_m), 0,
     E_MAX).  Called by the trial loops (run_muscles, simulate) before
     muscles_step_trial, so the unit kernel sees one excitation per muscle either
     way.  Inlined into the trial loop, where no unit loop competes for registers;
@@ -312,24 +312,24 @@ def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
     tendon forces at the step's start).  mus: MuscleIn; st:
     UnitState, whose (T, M, U) arrays are updated in place at [i].
 
-    Discharge process (docs/model.md §2): while E >= RTE the unit fires at
+    Discharge process (docs/model.md#discharge-process): while E >= RTE the unit fires at
     FR = min(g (E - RTE) + mfr, FR_max); at each discharge the next ISI is
     (1/FR)(1 + cv xi) (cv: the muscle's isi_cv, or with pool.isi_cv_model
-    "moritz2005" isi_cv_moritz of the unit's drive E - RTE, docs/model.md D12-2),
+    "moritz2005" isi_cv_moritz of the unit's drive E - RTE, docs/model.md#decision-drive-dependent-isi-cv),
     floored at the refractory period, and the halved normalised
     rate nFR = (1/ISI)/FR_max/2 is held until the next discharge.  Discharges whose
     time falls in [t, t + dt) act within this step.
-    DECISION (docs/model.md §2 first-discharge phase): a unit recruited during a run has
+    DECISION (docs/model.md#decision-first-discharge-phase): a unit recruited during a run has
     nFR = 0 until its first discharge, which falls at a uniformly random phase of
     its first ISI, so units never start in lockstep.
 
-    Common input (docs/model.md D12-1, when mp[P_CI_SD] > 0): the callers have
+    Common input (docs/model.md#decision-common-synaptic-input, when mp[P_CI_SD] > 0): the callers have
     already replaced each muscle's E by E (1 + sd y) (apply_common_input).
 
-    Contraction (docs/model.md §3): Ca2+ gamma by explicit Euler with
+    Contraction (docs/model.md#motor-unit): Ca2+ gamma by explicit Euler with
     tau_act/tau_rel, active state q(gamma, lce), tendon force from lse, CE velocity
     from the force-velocity relation at f = F_se / (q Fmax), and the CE length by
-    the stabilised step of ce_update (docs/model.md §7.2).
+    the stabilised step of ce_update (docs/model.md#step-accuracy).
 
     Two passes over the units: the discharges (scalar; a unit fires every ~25-125
     steps, so the branch is rarely taken), then the contraction, which is

@@ -100,7 +100,7 @@ class _Validated:
 
 @dataclass(frozen=True)
 class PoolParams(_Validated):
-    """Motor-unit pool: recruitment, rate coding and discharge noise (docs/model.md §2)."""
+    """Motor-unit pool: recruitment, rate coding and discharge noise (docs/model.md#motor-unit-pool)."""
 
     n_units: int = field(default=60, metadata=_meta("", "paper eq. 7: n = 60", 1, 1000))
     recruitment_range: float = field(default=75.0, metadata=_meta("", "paper eq. 7: RR = 75", 1, 1e4, lo_open=True))
@@ -112,7 +112,7 @@ class PoolParams(_Validated):
     isi_cv: float = field(default=0.2, metadata=_meta("", "paper: Gaussian ISI noise with CV 0.2", 0, 0.5))
     refractory_s: float = field(default=0.005, metadata=_meta(
         "s",
-        "DECISION (docs/model.md §2 'non-positive or tiny draw'): an ISI draw shorter than this "
+        "DECISION (docs/model.md#decision-isi-refractory-floor): an ISI draw shorter than this "
         "is floored to it. 5 ms is a motoneuron's absolute refractory period order; at "
         "41.6 pps it needs xi < -3.96 (p = 4e-5 per discharge), so the CV stays 0.2.",
         0.0005, 0.02))
@@ -122,7 +122,8 @@ class PoolParams(_Validated):
         unit="", source="'constant' (the paper: every ISI with CV isi_cv) or 'moritz2005': a unit's ISI CV "
         "falls with its drive above threshold, CV = isi_cv_floor + isi_cv_excess exp(-(E - RTE) / "
         "isi_cv_decay_e) (Moritz, Barry, Pascoe & Enoka 2005, J Neurophysiol 93:2449; the form used by "
-        "Nagamori, Laine & Valero-Cuevas 2021, PLoS Comput Biol 17:e1008707); docs/model.md D12-2"))
+        "Nagamori, Laine & Valero-Cuevas 2021, PLoS Comput Biol 17:e1008707); "
+        "docs/model.md#decision-drive-dependent-isi-cv"))
     isi_cv_floor: float = field(default=0.10, metadata=_meta(
         "", "moritz2005: the CV reached well above threshold, 10 % (Moritz et al. 2005)", 0, 0.5))
     isi_cv_excess: float = field(default=0.20, metadata=_meta(
@@ -135,10 +136,12 @@ class PoolParams(_Validated):
     common_input_sd: float = field(default=0.0, metadata=_meta(
         "fraction of E", "SD of the low-pass common input shared by all units of a muscle, as a fraction of the "
         "excitation: each unit receives E (1 + sd y(t)), y unit-variance (Negro & Farina 2012; Dideriksen, "
-        "Negro, Enoka & Farina 2012, J Neurophysiol 107:3357); 0 = off, the paper; docs/model.md D12-1",
+        "Negro, Enoka & Farina 2012, J Neurophysiol 107:3357); 0 = off, the paper; "
+        "docs/model.md#decision-common-synaptic-input",
         0, 1))
     common_input_cutoff_hz: float = field(default=2.5, metadata=_meta(
-        "Hz", "DECISION (docs/model.md D12-1): cutoff of its 2nd-order Butterworth low-pass; the common drive "
+        "Hz", "DECISION (docs/model.md#decision-common-synaptic-input): cutoff of its 2nd-order "
+        "Butterworth low-pass; the common drive "
         "that reaches force lies below ~5 Hz (Dideriksen et al. 2012; Negro & Farina 2012); 2.5 Hz is that "
         "band's middle", 0.1, 50))
     common_input_correlation: float = field(default=0.0, metadata=_meta(
@@ -156,7 +159,7 @@ class PoolParams(_Validated):
 
 @dataclass(frozen=True)
 class MuscleParams(_Validated):
-    """Hill-type activation and contraction of each motor unit (docs/model.md §3)."""
+    """Hill-type activation and contraction of each motor unit (docs/model.md#motor-unit)."""
 
     c_mol_l: float = field(default=1.373e-4, metadata=_meta("mol/l", "paper eq. 1: c = 0.1373e-3", 0, 1, lo_open=True))
     tau_act_s: float = field(default=0.089, metadata=_meta("s", "paper eq. 1: tau_act = 89 ms", 0.002, 10))
@@ -181,14 +184,15 @@ class MuscleParams(_Validated):
         "lengthening branch flattens toward a singular, force-free lengthening", 1, 100))
     f_lin_frac: float = field(default=0.95, metadata=_meta(
         "",
-        "DECISION (docs/model.md §3 linear eccentric condition): beyond F_isom + f_lin_frac "
+        "DECISION (docs/model.md#decision-linear-eccentric): beyond F_isom + f_lin_frac "
         "(F_ecc - 1) F_isom the eccentric hyperbola is continued along its tangent, so "
         "velocity stays finite and C1. 0.95 keeps 95 % of the published curve.",
         0, 1, lo_open=True, hi_open=True))
     l_mtc_ref_m: float = field(default=0.312, metadata=_meta(
         "m", "paper eq. 3: l_mtc = 0.312 m (isometric; at theta_ref when moving)", 0, 10, lo_open=True))
     resting_active_state: str = field(default="q0", metadata=dict(
-        unit="", source="DECISION (docs/model.md §9.1): 'q0' (the paper, eq. 2): every unit holds at least "
+        unit="", source="DECISION (docs/model.md#resting-active-state): 'q0' (the paper, eq. 2): "
+        "every unit holds at least "
         "q0, so a silent unit carries q0 Fmax F_isom and its force-velocity relation brakes the joint "
         "(~1.2 Fmax N per m/s at zero CE speed, over a speed range that scales with q0); 'zero': q0 "
         "leaves eq. 2 (q = (rho gamma)^3 / (1 + (rho gamma)^3)) and a unit whose q is <= 1e-9 (never "
@@ -202,19 +206,19 @@ class MuscleParams(_Validated):
 
 @dataclass(frozen=True)
 class PlantParams(_Validated):
-    """How the muscles attach to the MJCF forearm (docs/model.md §3 and §5)."""
+    """How the muscles attach to the MJCF forearm (docs/model.md#musculotendon-length and docs/model.md#plant)."""
 
     theta_ref_deg: float = field(default=90.0, metadata=_meta(
         "deg",
-        "DECISION (docs/model.md §3): the elbow angle at which l_mtc = l_mtc_ref. 90 deg of "
+        "DECISION (docs/model.md#decision-theta-ref): the elbow angle at which l_mtc = l_mtc_ref. 90 deg of "
         "flexion, where the paper's isometric data and most moment-arm data are taken.",
         0, 145))
     hold_angle_deg: float = field(default=90.0, metadata=_meta(
         "deg", "isometric hold angle; 90 deg = theta_ref gives the paper's l_mtc = 0.312 m", 0, 145))
     vertical_plane: bool = field(default=False, metadata=dict(
-        unit="", source="docs/model.md §5: horizontal plane by default (gravity does not load "
+        unit="", source="docs/model.md#plane-of-movement: horizontal plane by default (gravity does not load "
         "the joint); True points gravity along the forearm's hanging direction"))
-    # --- the relaxed elbow's passive mechanics (docs/model.md §9.2; 0 = the paper's model) ---
+    # --- the relaxed elbow's passive mechanics (docs/model.md#passive-joint; 0 = the paper's model) ---
     passive_stiffness_nm_per_rad: float = field(default=0.0, metadata=_meta(
         "N m/rad", "passive joint stiffness, a MuJoCo joint spring about passive_neutral_deg, added to "
         "the MJCF's (none). 0 = the paper's model. The passive set: 2 N m/rad, the relaxed elbow's "
@@ -264,7 +268,7 @@ class ControllerParams(_Validated):
         "%", "DECISION: the dynamic feed-forward varies the co-contraction within +- this % of its level, "
         "every 0.5 s choosing the level whose torque error cancels the internal model's accumulated "
         "torque error, so that the recruitment steps (a unit enters at its minimum rate) do not leave "
-        "the slow movements short (docs/model.md §6.3.2); 0 = a fixed co-contraction", 0, 50))
+        "the slow movements short (docs/model.md#cocontraction-schedule); 0 = a fixed co-contraction", 0, 50))
     feedback: bool = field(default=True, metadata=dict(
         unit="", source="DECISION: delayed PD feedback on angle and speed error, on by default"))
     kp_nm_per_rad: float = field(default=6.0, metadata=_meta(

@@ -164,7 +164,7 @@ class Plant:
                 raise MJCFError(f"plant.{nm}={getattr(plant_params, nm)} lies outside the joint range "
                                 f"{math.degrees(lo):.1f}..{math.degrees(hi):.1f} deg of the {where}")
         model.eq_data[model.equality("hold").id, 0] = math.radians(plant_params.hold_angle_deg)
-        # the relaxed elbow's passive mechanics (plant.passive_*; docs/model.md §9.2), as MuJoCo's
+        # the relaxed elbow's passive mechanics (plant.passive_*; docs/model.md#passive-joint), as MuJoCo's
         # own joint spring and damper: added to the MJCF's (both 0 in the paper's model, which
         # leaves the compiled model untouched).  MuJoCo's Euler integrator takes the damping
         # implicitly; the hold constraint of the isometric protocol takes the spring's torque

@@ -1,4 +1,4 @@
-"""The motor-unit pool's constants and rate coding (docs/model.md §2), in NumPy.
+"""The motor-unit pool's constants and rate coding (docs/model.md#motor-unit-pool), in NumPy.
 
 These are the closed-form parts; the discharge process itself (ISI draws, held
 stimulation) runs inside the kernels (:mod:`neuroelbow.kernels`) and its NumPy

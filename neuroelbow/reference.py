@@ -53,8 +53,8 @@ def phase_uniform(key, counter):
 
 
 def isi_cv(drive, p: ModelParams):
-    """The ISI CV of units driven drive = E - RTE above threshold (docs/model.md
-    D12-2): pool.isi_cv for "constant"; for "moritz2005" floor + excess
+    """The ISI CV of units driven drive = E - RTE above threshold (docs/model.md#decision-drive-dependent-isi-cv):
+    pool.isi_cv for "constant"; for "moritz2005" floor + excess
     exp(-drive / decay), and 0 when pool.isi_cv is 0 (discharge noise off)."""
     pool = p.pool
     if pool.isi_cv_model == "constant" or pool.isi_cv == 0.0:
@@ -63,7 +63,7 @@ def isi_cv(drive, p: ModelParams):
 
 
 class CommonInput:
-    """The common synaptic input of one trial (docs/model.md D12-1), step by step:
+    """The common synaptic input of one trial (docs/model.md#decision-common-synaptic-input), step by step:
     2nd-order Butterworth low-pass at pool.common_input_cutoff_hz (scipy.signal.butter
     at dt, b scaled to unit output variance by the impulse response's energy over
     200 time constants), direct form II transposed from rest, fed with sqrt(12) (u -
@@ -112,7 +112,7 @@ def active_state(gamma, lce, p: ModelParams):
 
 
 def force_velocity(f, q, fiso, lce, p: ModelParams):
-    """Force-velocity as docs/model.md §3.6 restates it, vectorised: (v, num, den), the
+    """Force-velocity as docs/model.md#force-velocity restates it, vectorised: (v, num, den), the
     CE velocity (m/s, negative = shortening) and its slope dv/df = num / den on the
     selected branch, each branch over a common denominator as kernels.force_velocity
     writes it (same operations, same order)."""
@@ -145,7 +145,7 @@ def force_velocity(f, q, fiso, lce, p: ModelParams):
 
 
 def ce_velocity(f, q, fiso, lce, p: ModelParams):
-    """Force-velocity as docs/model.md §3.6 restates it, vectorised (m/s, negative = shortening)."""
+    """Force-velocity as docs/model.md#force-velocity restates it, vectorised (m/s, negative = shortening)."""
     return force_velocity(f, q, fiso, lce, p)[0]
 
 
@@ -188,7 +188,7 @@ class Twin:
         fq = q * self.fmax
         f = fse / fq
         v, num, den = force_velocity(f, q, fiso, l, p)
-        # the stabilised CE step (docs/model.md §7.2): lce + dt v (1 + z) / (1 + z + z^2)
+        # the stabilised CE step (docs/model.md#step-accuracy): lce + dt v (1 + z) / (1 + z + z^2)
         # with z = zn / zd = -dt dv/dlce, the tendon's share (dv/df) 2 kse lse / (q Fmax),
         # 0 where the tendon is slack, over the common denominator zd^2 (one division);
         # vmtc: dl_mtc/dt over the step (kernels.ce_update's), broadcast like lmtc

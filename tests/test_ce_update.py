@@ -1,4 +1,4 @@
-"""The CE-length update (kernels.ce_update, docs/model.md §7.2): the force-velocity
+"""The CE-length update (kernels.ce_update, docs/model.md#step-accuracy): the force-velocity
 slope it uses, its stability and steady state, and its time-step convergence on the
 eccentric branch, for imposed lengthening and in the closed-loop flexion."""
 
@@ -65,7 +65,7 @@ def test_slope_matches_finite_difference_on_every_branch(q, lce_rel, a_rel, f_ec
 @pytest.mark.parametrize("lce", [0.12, 0.136, 0.15])
 def test_slope_drops_by_sigma_at_fiso_and_is_continuous_at_flin(params, q, lce):
     """At f = F_isom the slope dv/df drops by exactly the factor sigma (the meaning of
-    sigma, docs/model.md §3.6); at f_lin (hyperbola -> tangent) it is continuous.  The
+    sigma, docs/model.md#decision-eccentric-reading); at f_lin (hyperbola -> tangent) it is continuous.  The
     probes are 1e-12 f_iso apart, where the slope of a piece changes by ~1e-12 / (f -
     c) relative (<= 1e-9 here): we allow 1e-8."""
     m = params.muscle
@@ -177,24 +177,24 @@ def test_eccentric_force_converges_with_the_time_step(speed_deg_s):
     60 units recruited (E = 10): every unit eccentric, the resting ones stiff
     (z > 1 at 1 ms; > 2 at 29 deg/s, where explicit Euler diverges and the test
     fails).  Forces at dt = 1, 0.5 and 0.25 ms compared on the 1 ms grid over the last
-    200 ms of the ramp, with D1 = max |F(1 ms) - F(0.5 ms)| / F and D2 the same for
+    200 ms of the ramp, with d1 = max |F(1 ms) - F(0.5 ms)| / F and d2 the same for
     0.5 vs 0.25 ms.
 
-    The tolerance for D1, from the error expansion: the step's error is
+    The tolerance for d1, from the error expansion: the step's error is
     e(h) = C1 h + C2 h^2 + ..., first order from the resting units (their tendon lags
     by up to one step of l_mtc motion) and second order from the recruited ones
     (z ~ 0.2: lag z / (1 + z) of a step, O(h^2)); both raise the eccentric force, so
-    the terms have one sign.  Then D1 = 0.5 C1 + 0.75 C2 (ms units) and
-    D2 = 0.25 C1 + 0.1875 C2, so D2 / 0.25 ms estimates C, and D1 <= 4 D2 (= 2 D2 for
-    pure first order, 4 D2 for pure second order).  We check that, D1 <= 1 % of the
-    force (the %MVC calibration's own tolerance, docs/model.md D9), that the recruited
-    units alone converge at second order (their D1 / D2 >= 3; it would be ~2 with plain
+    the terms have one sign.  Then d1 = 0.5 C1 + 0.75 C2 (ms units) and
+    d2 = 0.25 C1 + 0.1875 C2, so d2 / 0.25 ms estimates C, and d1 <= 4 d2 (= 2 d2 for
+    pure first order, 4 d2 for pure second order).  We check that, d1 <= 1 % of the
+    force (the %MVC calibration's own tolerance, docs/model.md#decision-mvc-calibration), that the recruited
+    units alone converge at second order (their d1 / d2 >= 3; it would be ~2 with plain
     linearly implicit Euler, D = 1 + z), and that the error against a 1/16 ms run
     shrinks with dt.  Measured (20 / 29 deg/s): z of the resting units 1.5 / 2.9 in
-    the converged state (10.4 / 10.6 in the lagged state at 1 ms), D1 0.32 / 0.47 %,
-    D2 0.35 / 0.21 % (at 20 deg/s the resting units leave the stiff regime between 0.5
-    and 0.25 ms, so D2 > D1 there), error at 1 ms 0.72 / 0.88 % (resting units 7.3 /
-    8.6 % of their 13 N, recruited 0.07 / 0.11 %), recruited D1 / D2 3.7 / 3.7."""
+    the converged state (10.4 / 10.6 in the lagged state at 1 ms), d1 0.32 / 0.47 %,
+    d2 0.35 / 0.21 % (at 20 deg/s the resting units leave the stiff regime between 0.5
+    and 0.25 ms, so d2 > d1 there), error at 1 ms 0.72 / 0.88 % (resting units 7.3 /
+    8.6 % of their 13 N, recruited 0.07 / 0.11 %), recruited d1 / d2 3.7 / 3.7."""
     params = ModelParams()
     params = dataclasses.replace(params, pool=dataclasses.replace(params.pool, isi_cv=0.0))
     u = math.radians(speed_deg_s) * 0.04
@@ -301,9 +301,8 @@ def test_flexion_20deg_s_each_trial_converged_at_1ms(flexion_two_steps):
     Which trials: those whose units were recruited the same number of times at both
     steps, at least half of them.  Recruitment is a discontinuity of the model: a
     unit whose excitation dips below its threshold is derecruited and, recruited
-    again, fires at a new random phase (docs/model.md section 2, first-discharge
-    phase), so where the excitation grazes a threshold the O(dt) difference between
-    the two steps' runs decides whether it flips, and that trial's discharges (not
+    again, fires at a new random phase (docs/model.md#decision-first-discharge-phase),
+    so where the excitation grazes a threshold the O(dt) difference between the two steps' runs decides whether it flips, and that trial's discharges (not
     its statistics) differ from there on.  Measured with the tracking co-contraction
     schedule (8 trials): trial 2's flexor unit 22 (RTE 5.2333) came within 3e-4 of
     its threshold at 3.4295 s at 1 ms and dipped 1e-4 below it for 1 ms at 0.5 ms

@@ -1,5 +1,5 @@
 """Issue 12: the common synaptic input, the Moritz 2005 ISI CV, the resting
-baseline, the segment CV, and the named parameter sets (docs/model.md D12-1..D12-5)."""
+baseline, the segment CV, and the named parameter sets (docs/model.md#full-force-range)."""
 
 import math
 
@@ -72,7 +72,7 @@ def test_filter_is_designed_once_per_process(plant):
     """Building the state again for the same cutoff and dt reuses the filter: its
     design ends in a multi-threaded BLAS dot product, whose spinning worker threads
     took a core from the next parallel kernel when every run designed it again
-    (docs/model.md D12-1; README, the common input's cost)."""
+    (docs/model.md#decision-common-synaptic-input; README, the common input's cost)."""
     p = ModelParams.from_dict({"pool": CI})
     K.pack_params(p, plant.dt)
     before = K.common_input_filter.cache_info()

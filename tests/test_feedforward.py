@@ -1,4 +1,4 @@
-"""The dynamic feed-forward moves the arm by itself (docs/model.md §5.1).
+"""The dynamic feed-forward moves the arm by itself (docs/model.md#dynamic-feed-forward).
 
 With feedback off and no discharge noise (pool.isi_cv = 0) the only thing that moves
 the arm is the feed-forward: the excitations the internal model (the noise-free
@@ -7,9 +7,9 @@ plan's forces along the planned kinematics.  The criteria are the ones the model
 held to: the mean speed over the 3 s window within 5 % of the target and the final
 angle within 2 deg.  The plan, 50 -> 120 deg, leaves 20 deg/s its 3 s window; at 30
 deg the flexor works on the descending limb of its force-length relation and a loaded
-arm with feedback off is statically unstable there (docs/model.md §5.1).  2 deg/s is
+arm with feedback off is statically unstable there (docs/model.md#dynamic-feed-forward).  2 deg/s is
 the hard case: there the recruitment steps decide, and only the co-contraction
-schedule (docs/model.md §6.3.2) meets the criterion.
+schedule (docs/model.md#cocontraction-schedule) meets the criterion.
 """
 
 import dataclasses

@@ -1,4 +1,4 @@
-"""The isometric experiment's force statistics (docs/model.md §4)."""
+"""The isometric experiment's force statistics (docs/model.md#isometric-statistics)."""
 
 import numpy as np
 import pytest
@@ -51,7 +51,7 @@ def test_cv_highest_at_lowest_level_and_falls_to_20pct(curve):
 
 
 def test_cv_at_2_to_5_pct_in_physiological_band(model):
-    """The band: a factor of two either side of Moritz et al. 2005 (docs/model.md §4:
+    """The band: a factor of two either side of Moritz et al. 2005 (docs/model.md#comparison-data:
     CV 4.9 % at 2 %MVC, 2.6 % at 5 %MVC).  Why a factor of two: those values are
     read off a figure of another muscle (first dorsal interosseous, not an elbow
     flexor), and between subjects the CV of force at 2-5 %MVC in that literature

@@ -32,7 +32,7 @@ def test_lowpass_keeps_slow_and_removes_fast_zero_phase():
 
 
 def test_sparc_and_ldlj_reference_values():
-    """docs/model.md §5: speed exp(-5 t^2), t in [-1, 1) at 100 Hz gives SPARC = -1.41403 and
+    """docs/model.md#measures: speed exp(-5 t^2), t in [-1, 1) at 100 Hz gives SPARC = -1.41403 and
     LDLJ = -5.81636 with Balasubramanian et al.'s definitions."""
     t = np.arange(-1, 1, 0.01)
     v = np.exp(-5 * t ** 2)

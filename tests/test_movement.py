@@ -151,7 +151,7 @@ def test_impedance_probe_sees_a_viscous_field(model):
     joint's response to the pulse shifts a unit's recruitment between the twins (a
     force step of ~1.5 N), the second-order fit is poor and says so.  Which levels
     shift a unit depends on the plan's excitations (the co-contraction schedule,
-    docs/model.md §6.3.2).  Measured with the schedule's lag accounting (issue 20
+    docs/model.md#cocontraction-schedule).  Measured with the schedule's lag accounting (issue 20
     item 8), r2 (damping N m s/rad) at B = 0: 0.952 (0.39), 0.25: 0.75, 0.5: 0.980
     (1.21), 1: 0.65, 3: -2.7, 5: 0.76, and at 2, 4, 6, 8: 0.9987, 0.9992, 0.9994,
     0.9994 (3.02, 4.97, 6.98, 9.02); the pair is two of the latter, 4 apart (the

@@ -113,7 +113,7 @@ def _longest_alternation(x):
 # crossed first by low-q (unrecruited) units, from ~0.012-0.015 m/s of l_mtc lengthening
 # (17-21 deg/s at r = 0.04 m), and at 0.5 m/s the overshoot even slackened tendons
 # (explicit Euler: runs of 34-37 alternations, up to 120 slackened units).  The
-# stabilised step (kernels.ce_update, docs/model.md §7.2) has the factor
+# stabilised step (kernels.ce_update, docs/model.md#step-accuracy) has the factor
 # 1 / (1 + z + z^2) in (0, 1] instead, for every z = dt |dv/dlce|: every case passes,
 # the fast ones included, so none is marked xfail.
 @pytest.mark.parametrize("speed_m_s, stretch_m, e", [

@@ -1,6 +1,6 @@
 """Passive mechanics as a choice (muscle.resting_active_state, plant.passive_*, the
 `passive` set) and where the joint's damping comes from (movement.damping_decomposition).
-docs/model.md §9."""
+docs/model.md#passive-mechanics."""
 
 import dataclasses
 import math
@@ -49,7 +49,7 @@ def test_resting_units_hold_no_force_without_the_floor(speed):
     force rises under lengthening and falls under shortening (the brake the switch
     removes): the contrast shows the test would see a floor left in."""
     f_paper, q_paper = _resting_forces(ModelParams(), speed)
-    assert f_paper[0] == pytest.approx(9.9, abs=0.2)  # docs/model.md §3.2: q0 F_total F_isom
+    assert f_paper[0] == pytest.approx(9.9, abs=0.2)  # docs/model.md#active-state: q0 F_total F_isom
     # the brake: lengthening raises the silent units' force, shortening lowers it
     assert (f_paper[-1] - f_paper[0]) * np.sign(speed) > 0.02 * f_paper[0]
     f_zero, q_zero = _resting_forces(_zero(ModelParams()), speed)
@@ -195,8 +195,8 @@ def test_passive_set_flexion_at_2_deg_s_finishes_and_tracks():
     loop settles in the final hold; without the plan's spring compensation the
     1 N m spring at 120 deg would leave it ~10 deg short against kp = 6), and the
     trials' mean speed is within 20 % of the target.  Not asserted: a low CV.  The
-    joint's damping without the brake is ~0.35 N m s/rad (docs/model.md §9.3), and
-    the speed fluctuates by several deg/s at the loop's 1.6 Hz mode (§9.4)."""
+    joint's damping without the brake is ~0.35 N m s/rad (docs/model.md#damping-decomposition), and
+    the speed fluctuates by several deg/s at the loop's 1.6 Hz mode (docs/model.md#passive-set-measured)."""
     p = load_named("passive")
     plant = Plant.load(p.plant)
     plan = MV.FlexionPlan(start_deg=50, amplitude_deg=70, speed_deg_s=2.0)

@@ -23,7 +23,7 @@ def test_mjcf_compiles_with_names_and_1ms_timestep(plant):
                         ("SENSOR", m.nsensor), ("EQUALITY", m.neq), ("SITE", m.nsite)):
         for i in range(1 if kind == "BODY" else 0, count):
             assert mujoco.mj_id2name(m, getattr(mujoco.mjtObj, f"mjOBJ_{kind}"), i), (kind, i)
-    # anthropometry (docs/model.md §5): 1.6 kg, COM 0.17 m, 0.075 kg m^2 about the elbow
+    # anthropometry (docs/model.md#forearm): 1.6 kg, COM 0.17 m, 0.075 kg m^2 about the elbow
     b = m.body("forearm")
     assert b.mass[0] == pytest.approx(1.6)
     assert np.linalg.norm(b.ipos) == pytest.approx(0.17)

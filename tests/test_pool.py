@@ -1,4 +1,4 @@
-"""Pool constants and rate coding against the formulas of docs/model.md §2."""
+"""Pool constants and rate coding against the formulas of docs/model.md#motor-unit-pool."""
 
 import numpy as np
 import pytest

@@ -41,7 +41,7 @@ def test_a_9_hz_modulation_is_found_at_9_hz(f_mod):
     the 8-12 Hz band holds most of the variance.  The ripple alone keeps > 95 % of
     its power in the band: on a bin (9.0 Hz) the untapered periodogram holds it in
     one bin (less the filter's edge transients: 99.99 % measured), between bins
-    (9.17 Hz) its leakage spreads a little (docs/model.md, measures).  With the noise (unit
+    (9.17 Hz) its leakage spreads a little (docs/model.md#measures).  With the noise (unit
     white before the 20 Hz filter: ~7 % of the variance, spread over 0-20 Hz;
     measured 93 % in 8-12 Hz and < 2.5 % in each other band) the band holds > 85 %
     and no other band 5 %.  A wrong sampling rate, band edge or one-sided scaling
@@ -135,7 +135,7 @@ def test_identical_trials_have_no_trial_to_trial_part(model):
     """Trials that run the same random numbers (one seed's keys for all three) are the
     same trial: the trial-to-trial part is zero and all the variance is common.
     With pool.isi_cv = 0 alone the trials still differ through their units'
-    first-discharge phases (random per trial, docs/model.md §2): the part is then
+    first-discharge phases (random per trial, docs/model.md#first-discharge): the part is then
     small but not zero (measured 5 % of the variance at 10 deg/s), and the
     Hill-only variant (rate mode: no discharges, so no phases) of the attribution is
     again identical trials."""

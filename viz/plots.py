@@ -71,7 +71,7 @@ def _fig3_finish(fig, a, b, title, path):
 
 def plot_fig3(result: dict, path, baseline: str = "total") -> None:
     """The paper's Fig. 3: SD (a) and CV (b) of force vs mean force, mean +- SD across
-    trials, with Moritz et al. 2005's CV overlaid (docs/model.md §4).  baseline:
+    trials, with Moritz et al. 2005's CV overlaid (docs/model.md#comparison-data).  baseline:
     "total" (the CV of total force, the paper) or "zeroed" (of the force above the
     resting baseline, as a dynamometer zeroed at rest reads it)."""
     key = _cv_key(result, baseline)
