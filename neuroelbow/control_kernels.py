@@ -126,7 +126,7 @@ def movement_excitations(k, off, th, om, lm, r_flex, r_ext, control, buf_th, buf
     """CTRL_MOVEMENT at step k of a trial whose plan rows start at off: the
     feed-forward torque plus the optional delayed PD feedback on the angle and speed
     errors, split into flexor and extensor forces above a co-contraction force, each
-    mapped to an excitation through the inverse static relation (docs/model.md#the-controller;
+    mapped to an excitation through the inverse static relation (docs/model.md#movement;
     built by movement.build_inputs).  buf_th, buf_om: the trial's delay lines (rows of
     Outputs.buf_angle / buf_speed), written here."""
     ndelay = buf_th.shape[0]

@@ -74,9 +74,9 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
     "jit.py": "138ca885df748b2887aa4b850986dae8f7ef85c599a0542b6867c888685442df",
-    "kernel_inputs.py": "d066a35d1a80ebba3dcd881d37b499c0d64ac2f9e7313040ba71503b33a64d5e",
-    "muscle_kernels.py": "ef5e6bc63df709cd9ca6b3f4bbf0c9405b8019d83201a7a7678705c383f8be0b",
-    "control_kernels.py": "fb6785ed8e1c7fd347c8709c2bbd394e1ce8d04de926299e51dc015a5d3a64a5",
+    "kernel_inputs.py": "b14d12b5ebc2b5bb6feebd87a79742ca0c6eacfcad5056b7d6200a28d9322ff7",
+    "muscle_kernels.py": "a60a31589f8cdfada8e30d4c3ecf7a0a7e0cb7b5a0c4387f5161e7bc5a56633f",
+    "control_kernels.py": "5c0600aa8cc640d24e9f330cfc4a7afbca6e120a8d3ab1691f4c5baacd56ece4",
 }
 
 
@@ -174,7 +174,8 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
             control_excitations(i, k, off, th, om, lm, plant.r_flex, plant.r_ext, control, buf_th[i], buf_om[i], e)
             vm[0] = -plant.r_flex * om  # dl_mtc/dt over the step, at the step's joint speed
             vm[1] = plant.r_ext * om
-            if use_ci:  # the common synaptic input (docs/model.md D12-1): e becomes what the units receive
+            # the common synaptic input (docs/model.md#decision-common-synaptic-input): e becomes what the units receive
+            if use_ci:
                 apply_common_input(i, k, e, muscles.keys, ci, muscles.mp)
             muscles_step_trial(i, t, dt, e, lm, vm, muscles, state, force)
             # --- the resistive field (control_kernels: one function per FIELD_* kind)

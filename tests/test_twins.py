@@ -14,6 +14,7 @@ from neuroelbow import engine
 from neuroelbow import kernels as K
 from neuroelbow import movement
 from neuroelbow import reference as R
+from neuroelbow.fields import FIELD_KINDS
 from neuroelbow.movement import Field, FlexionPlan
 from neuroelbow.params import ModelParams, PlantParams
 from neuroelbow.plant import Plant
@@ -82,6 +83,7 @@ def _controller_twin(params, plant, mv, keys, nsteps, delay_error=0):
     kp, kd, f_cc, feedback = cin.kp, cin.kd, cin.f_cc, cin.feedback
     delay = cin.delay_steps + delay_error
     kind, level, const = cin.field_kind, cin.field_level, cin.field_const
+    field_spec = next(k for k in FIELD_KINDS.values() if k.code == kind)
     grid = (cin.inv_l0, cin.inv_dl, cin.inv_df)
     out = np.zeros((T, K.NCHANNEL, nsteps))
     for i in range(T):
@@ -113,16 +115,8 @@ def _controller_twin(params, plant, mv, keys, nsteps, delay_error=0):
             vm = np.array([-r_f * om, r_e * om])  # dl_mtc/dt over the step, as the kernel passes it
             fse, _, _ = twin.step(k * plant.dt, plant.dt, e[:, None], lm[:, None], g, l, n, tn, c, vm[:, None])
             force = [sum(fse[m].tolist()) for m in range(2)]
-            if kind == K.FIELD_LOAD:
-                tres = -level
-            elif kind == K.FIELD_COULOMB:  # -R tanh(omega / omega0)
-                tres = -level * math.tanh(om / const)
-            elif kind == K.FIELD_VISCOUS:  # -B omega
-                tres = -level * om
-            elif kind == K.FIELD_ELASTIC:  # -K (theta - theta0)
-                tres = -level * (th - const)
-            else:
-                tres = 0.0
+            # the field's NumPy twin (each kind's checked against its formula in tests/test_fields.py)
+            tres = float(field_spec.torque(level, const, th, om))
             d.ctrl[:] = force
             d.qfrc_applied[0] = tres
             mujoco.mj_step(plant.model, d)
