@@ -29,7 +29,6 @@ import numpy as np
 
 from . import engine
 from . import kernels as K
-from .feedforward import forget_learned_plans
 from .isometric import IsometricProtocol, run_isometric
 from .movement import build_inputs, realtime_flexion_inputs
 from .params import ModelParams
@@ -100,10 +99,16 @@ print(json.dumps({"maxrss_kb": hwm, "wall_s": t["wall_s"],
 def bench_studies(log=print, rss_trials=STUDY_RSS_TRIALS) -> dict:
     """(h): study throughput here vs local:2 (the same study, 64 trials x 10 s, 4 conditions
     in mixed chunks), and peak RSS of rss_trials-trial studies in fresh processes."""
-    import json
-
     from . import study as S
-    from .study_spec import condition_model, condition_nsteps
+    from .study_spec import condition_model, condition_nsteps, study_models
+
+    return study_models(_bench_studies)(S, condition_model, condition_nsteps, log, rss_trials)
+
+
+def _bench_studies(S, condition_model, condition_nsteps, log, rss_trials) -> dict:
+    """bench_studies' body, in one study build: the repeated runs reuse the plans
+    learned by the first, as one long-lived process would."""
+    import json
 
     out = {}
     st = S.validate_study({**BENCH_STUDY, "trials": 16})
@@ -275,7 +280,7 @@ def run_bench(log=print, repeat: int = 5, cold: bool = True, studies: bool = Tru
     # and what its inputs cost to make, once per plan: the dynamic feed-forward's
     # learning (nine co-contraction levels, movement.cocontraction_schedule), memoised
     # afterwards, so the trials, attribution variants and impedance twins reuse it
-    forget_learned_plans()
+    plant.derived.forget_plans()
     t0 = time.perf_counter()
     build_inputs(params, plant, plan, field)
     out["e_feedforward_learn_s"] = time.perf_counter() - t0

@@ -1,15 +1,15 @@
 """The controller's feed-forward (docs/model.md#feed-forward): the inverse static
 force-excitation table, the internal model (the noise-free muscles along the plan),
-the iterative learning of a plan's excitations and the co-contraction schedule, and
-the memo of learned plans."""
+the iterative learning of a plan's excitations and the co-contraction schedule; the
+tables and the learned plans are kept on the plant (plant.derived, neuroelbow.build)."""
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import os
 from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple
 
 import numpy as np
 
@@ -19,15 +19,24 @@ from .params import ModelParams
 from .plant import Plant
 
 
-def inverse_table(params: ModelParams, plant: Plant):
+class InverseTable(NamedTuple):
+    """The inverse static force-excitation relation E(l_mtc, F) on a grid."""
+
+    table: np.ndarray  # (nl, nf) excitations, read-only
+    grid: np.ndarray  # (l0 (m), dl (m), df (N)): lengths l0 + i dl, forces j df
+    mvc_force_n: float  # the static flexor force at E = 100 and l_mtc_ref (N): the %MVC reference
+
+
+def inverse_table(params: ModelParams, plant: Plant) -> InverseTable:
     """E(l_mtc, F): inverse of the static force-excitation relation over the lengths the
-    joint range allows.  Returns (table (nl, nf), grid (l0, dl, df), MVC force at
-    l_mtc_ref).  Where a force exceeds what a length allows, E saturates at 100."""
+    joint range allows (an InverseTable; it unpacks as (table, grid, mvc_force_n)).
+    Where a force exceeds what a length allows, E saturates at 100.  Built once per
+    (parameters, plant) and kept on the plant (plant.derived)."""
     lo, hi = plant.range_rad
-    return _inverse_table(params, max(plant.moment_arms_m), lo, hi)
+    r = max(plant.moment_arms_m)
+    return plant.derived.inverse.get((params, r, lo, hi), lambda: _inverse_table(params, r, lo, hi))
 
 
-@functools.lru_cache(maxsize=8)
 def _inverse_table(params: ModelParams, r: float, lo: float, hi: float, nl: int = 25, nf: int = 1001):
     th_ref = math.radians(params.plant.theta_ref_deg)
     lref = params.muscle.l_mtc_ref_m
@@ -47,7 +56,7 @@ def _inverse_table(params: ModelParams, r: float, lo: float, hi: float, nl: int 
         f = np.maximum.accumulate(F[i])  # monotone by construction; guard round-off
         table[i] = np.interp(fgrid, f, egrid)
     table.setflags(write=False)
-    return table, np.array([lmin, lens[1] - lens[0], df]), mvc_ref
+    return InverseTable(table, np.array([lmin, lens[1] - lens[0], df]), mvc_ref)
 
 
 def _einv(force, lmtc, table, grid):
@@ -316,20 +325,11 @@ def cocontraction_schedule(params, plant, theta, w, tau, cc, span_pct, dt=None, 
                "angle_lag_max_deg": math.degrees(worst)}
 
 
-_PLAN_MEMO: dict = {}
-PLAN_MEMO_BYTES = 64 * 2 ** 20
-
-
-def forget_learned_plans() -> None:
-    """Empty the memo of learned plans (the next build_inputs learns its plan again:
-    the benchmark's measure of the learning's cost)."""
-    _PLAN_MEMO.clear()
-
-
 def _dynamic_plan(params, plant, theta, w, tau, cc, b_ext=0.0):
-    """Memoised _learn_plan: the attribution variants, the impedance twins and a
-    sweep's repeated cells reuse the feed-forward of the same plan.  The key is
-    everything the internal model reads (not the ISI noise or the feedback)."""
+    """_learn_plan, kept on the plant (plant.derived.plans): the attribution variants,
+    the impedance twins and a sweep's repeated cells reuse the feed-forward of the
+    same plan.  The key is everything the internal model reads (not the ISI noise or
+    the feedback)."""
     import hashlib
 
     ident = dataclasses.replace(_noise_free(params), controller=dataclasses.replace(params.controller, feedback=False))
@@ -337,13 +337,7 @@ def _dynamic_plan(params, plant, theta, w, tau, cc, b_ext=0.0):
     for a in (theta, w, tau, np.broadcast_to(cc, tau.shape), np.broadcast_to(b_ext, tau.shape)):
         h.update(np.ascontiguousarray(a, float).tobytes())
     key = (ident, plant.dt, plant.moment_arms_m, h.hexdigest())
-    if key not in _PLAN_MEMO:
-        _PLAN_MEMO[key] = _learn_plan(params, plant, theta, w, tau, cc, b_ext)
-        # oldest out first, beyond PLAN_MEMO_BYTES (a study's chunks mix conditions,
-        # so its plans must outlive a chunk; one 37.5 s plan is 0.6 MB)
-        while len(_PLAN_MEMO) > 1 and sum(v[0].nbytes for v in _PLAN_MEMO.values()) > PLAN_MEMO_BYTES:
-            _PLAN_MEMO.pop(next(iter(_PLAN_MEMO)))
-    E, info = _PLAN_MEMO[key]
+    E, info = plant.derived.plans.get(key, lambda: _learn_plan(params, plant, theta, w, tau, cc, b_ext))
     return E.copy(), dict(info)
 
 

@@ -21,7 +21,7 @@ def _plan_forces(params, plant, plan: FlexionPlan, field: Field):
     agonist's force above it (N) and each muscle's co-contraction along the plan."""
     ctl = params.controller
     theta, w, a = plan.sample(plant.dt)
-    _, _, fmax_static = inverse_table(params, plant)
+    fmax_static = inverse_table(params, plant).mvc_force_n
     tau = (plant.inertia_kg_m2 * a + plant.damping_nms * w - field.torque_along(theta, w, plan.start_deg) - plant.gravity_torque_nm(theta)
            - plant.spring_torque_nm(theta))
     f_cc = ctl.cocontraction_pct_mvc / 100.0 * fmax_static
@@ -72,20 +72,15 @@ def build_inputs(params, plant, plan: FlexionPlan, field: Field, *, ext_torque=N
     return mv, theta.size, fmax_static
 
 
-_FULL_FORCE_MEMO: dict = {}
-
-
-def _full_force(params, lms):
+def _full_force(params, plant, lms):
     """Each muscle's static force at full excitation at the MTC lengths lms (n, 2),
-    memoised by (parameters, lengths): the conditions of a study that share a plan's
-    angles (every resistance, field and co-contraction of one speed) compute it
-    once, not once each (a 10,000-value factor list took 254 s to check)."""
-    key = (params, lms.tobytes())
-    if key not in _FULL_FORCE_MEMO:
-        if len(_FULL_FORCE_MEMO) >= 256:  # a few kB each; oldest out first
-            _FULL_FORCE_MEMO.pop(next(iter(_FULL_FORCE_MEMO)))
-        _FULL_FORCE_MEMO[key] = [K.static_force(100.0, np.ascontiguousarray(lms[:, m]), params) for m in range(2)]
-    return _FULL_FORCE_MEMO[key]
+    kept on the plant (plant.derived.full_force) by (parameters, lengths): the
+    conditions of a study that share a plan's angles (every resistance, field and
+    co-contraction of one speed) compute it once, not once each (a 10,000-value
+    factor list took 254 s to check)."""
+    return plant.derived.full_force.get(
+        (params, lms.tobytes()),
+        lambda: [K.static_force(100.0, np.ascontiguousarray(lms[:, m]), params) for m in range(2)])
 
 
 def _check_feasible(params, plant, theta, tau, cc, field):
@@ -95,7 +90,7 @@ def _check_feasible(params, plant, theta, tau, cc, field):
     idx = np.unique(np.linspace(0, theta.size - 1, 201).astype(int))
     th, tq, cck = theta[idx], tau[idx], np.broadcast_to(cc, theta.shape)[idx]
     needs, lms = _muscle_forces(plant, tq, cck), _lmtc(params, plant, th)
-    full = _full_force(params, lms)
+    full = _full_force(params, plant, lms)
     for m, (name, r, sign) in enumerate((("flexor", r_f, 1.0), ("extensor", r_e, -1.0))):
         need = needs[:, m]
         fmax = full[m]

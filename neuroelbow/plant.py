@@ -19,6 +19,7 @@ import mujoco
 import numpy as np
 
 from . import kernels as K
+from .build import Derived
 from .params import PlantParams
 
 __all__ = ["Plant", "default_mjcf_path", "MJCFError", "NAMES"]
@@ -81,6 +82,8 @@ class Plant:
     path: Path | None
     plant_params: PlantParams
     xml: str = field(default="", repr=False)  # the MJCF's text, as compiled
+    # what the scenarios derive from (parameters, this plant) and keep: neuroelbow.build
+    derived: Derived = field(default_factory=Derived, repr=False, compare=False)
 
     @property
     def mjcf_sha256(self) -> str:

@@ -58,7 +58,7 @@ from .params import ModelParams, ParameterError, bad_value
 from .study_chunks import ChunkPlan, _iso_reference, default_chunk_trials, plan_chunks, run_chunk
 from .study_resume import _done_chunks, _read_meta, _read_part, _remove_stale_temporaries
 from .study_spec import (FLEX_UNITS, ISO_UNITS, NORMALISED_KEYS, STUDY_FORMAT, condition_nsteps,  # noqa: F401
-                         load_study, validate_study)
+                         load_study, study_models, validate_study)
 from .study_tables import (_add_sums, _conditions_frame, _fresh_dir, _part_name, _read_recording, _read_sums,
                            _read_table_file, _recording_name, _table, _units, _write_parquet, _write_recording,
                            _write_sums)
@@ -172,6 +172,7 @@ def _scheduler(spec):
     return start(spec)
 
 
+@study_models
 def run_study(study, out=None, *, resume: bool = False, scheduler=None, chunk_trials: int | None = None,
               progress=None, log=None, on_chunk=None, keep_windows: bool = False) -> StudyResult:
     """Run a study (a dict from :func:`load_study`, or the path of a study file).
@@ -487,6 +488,7 @@ def _check_chunk_memory(study, chunks, knob, named: bool) -> None:
         raise ParameterError(msg)
 
 
+@study_models
 def replay_study(directory, out=None, scheduler=None):
     """Re-run the study recorded in directory (its study.json: the study, every
     parameter set, the MJCF content) and compare its tables and its recordings with

@@ -3,7 +3,6 @@ batch (run_chunk, a pure function of its arguments: it may run on a Dask worker)
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import time
@@ -14,7 +13,7 @@ from . import engine
 from . import kernels as K
 from .params import ModelParams
 from .study_spec import (CHUNK_BYTES, FLEX_FACTORS, FLEX_UNITS, ISO_FACTORS, MVC_TRIALS, TRIALS_PER_CORE,
-                         condition_model, flex_parts, _model, condition_nsteps, _params_key)
+                         condition_model, flex_parts, condition_nsteps, _params_key, set_model)
 
 
 def default_chunk_trials(study, cores: int | None = None) -> int:
@@ -84,7 +83,7 @@ def _iso_reference(study, name) -> dict:
     SD of 0; tests/test_study.py compares the two)."""
     from .isometric import IsometricProtocol, _trial_measures, calibrate, measure_mvc, _check_mvc
 
-    m = _model(_params_key(study, name), study["mjcf"]["xml"])
+    m = set_model(study, name)
     s = study["settings"]
     proto = IsometricProtocol(trials=min(study["trials"], MVC_TRIALS), duration_s=s["duration_s"],
                               discard_s=s["discard_s"])
@@ -124,7 +123,7 @@ def run_chunk(study: dict, trials: list, references: dict | None = None, numba_t
     pset = conds[cis[0]]["param_set"]
     if any(conds[c]["param_set"] != pset for c in cis):
         raise ValueError("a chunk mixes parameter sets")
-    base = _model(_params_key(study, pset), study["mjcf"]["xml"])
+    base = set_model(study, pset)
     params, plant = base.params, base.plant
     T = len(trials)
     rec = {tuple(x) for x in study.get("record", [])}
@@ -156,19 +155,23 @@ def run_chunk(study: dict, trials: list, references: dict | None = None, numba_t
     return r
 
 
-@functools.lru_cache(maxsize=256)
-def _flex_inputs(params_json: str, mjcf_xml: str, cond_json: str, settings_json: str):
+def _flex_inputs(study, c: int):
     """(MovementInputs, nsteps, static MVC force, plan) of one flexion condition, built
-    once per process (a worker runs many chunks of the same conditions)."""
+    once per study build and kept on its model's plant (plant.derived.conditions): a
+    worker runs many chunks of the same conditions."""
     from .movement import build_inputs
 
-    study = {"scenario": "flex", "settings": json.loads(settings_json), "mjcf": {"xml": mjcf_xml}}
-    c = json.loads(cond_json)
-    study["param_sets"] = {c["param_set"]: json.loads(params_json)}
-    m = condition_model(study, c)
-    plan, fld = flex_parts(study, c)
-    mv, n, fmax_static = build_inputs(m.params, m.plant, plan, fld)
-    return mv, n, fmax_static, plan
+    cond = study["conditions"][c]
+    m = condition_model(study, cond)
+    key = (_params_key(study, cond["param_set"]), json.dumps(cond, sort_keys=True),
+           json.dumps(study["settings"], sort_keys=True))
+
+    def make():
+        plan, fld = flex_parts(study, cond)
+        mv, n, fmax_static = build_inputs(m.params, m.plant, plan, fld)
+        return mv, n, fmax_static, plan
+
+    return m.plant.derived.conditions.get(key, make)
 
 
 def _flex_chunk(study, trials, params, plant, js, windows=False):
@@ -176,12 +179,9 @@ def _flex_chunk(study, trials, params, plant, js, windows=False):
     (kernels.ControlIn.trial_cond / cond_off / cond_nsteps / cond_field_*)."""
     from .movement import BAND_KEY, band_column, cv_window_steps, speed_windows, trial_measures
 
-    conds = study["conditions"]
     local = sorted({c for c, _ in trials})
     idx = {c: n for n, c in enumerate(local)}
-    parts = [_flex_inputs(_params_key(study, conds[c]["param_set"]), study["mjcf"]["xml"],
-                          json.dumps(conds[c], sort_keys=True), json.dumps(study["settings"], sort_keys=True))
-             for c in local]
+    parts = [_flex_inputs(study, c) for c in local]
     ctl0 = parts[0][0].control
     for mv, *_ in parts[1:]:  # what the batch shares (the parameter set's controller)
         c = mv.control

@@ -4,6 +4,7 @@ models its parameter sets build (memoised per process)."""
 
 from __future__ import annotations
 
+import contextvars
 import functools
 import hashlib
 import itertools
@@ -65,6 +66,83 @@ FACTOR_UNITS = {"speed_deg_s": "deg/s", "resistance_nm": "N m (load, coulomb) or
 # ======================================================================================
 # The study file
 # ======================================================================================
+# ======================================================================================
+# Models and conditions: a study's build
+# ======================================================================================
+def _params_key(study, name) -> str:
+    return json.dumps(study["param_sets"][name], sort_keys=True)
+
+
+class StudyModels:
+    """The models a study's conditions run on, each built once: one per parameter set
+    (and MJCF), one per (set, co-contraction, feedback) of a flexion study, sharing
+    the set's plant, on which the conditions' derived data (inverse tables, learned
+    plans, loop inputs: plant.derived) is kept.  run_study, validate_study and
+    replay_study each work on a fresh one (:func:`study_models`); a Dask worker,
+    which runs many chunks of the studies it is sent, keeps one for its process
+    (``WORKER_MODELS``, bounded)."""
+
+    def __init__(self, max_sets: int = 16, max_models: int = 64):
+        from .build import Bounded
+
+        self.sets = Bounded(max_items=max_sets)
+        self.controllers = Bounded(max_items=max_models)
+
+    def model(self, params_json: str, mjcf_xml: str):
+        from .model import Model
+
+        return self.sets.get((params_json, mjcf_xml), lambda: Model(json.loads(params_json), mjcf_xml=mjcf_xml))
+
+    def flex_model(self, params_json: str, mjcf_xml: str, cocontraction_pct_mvc, feedback):
+        """A flexion condition's model (its co-contraction and feedback on the set's
+        controller): the conditions of a long factor list share it."""
+        from .model import with_controller
+
+        return self.controllers.get((params_json, mjcf_xml, cocontraction_pct_mvc, feedback),
+                                    lambda: with_controller(self.model(params_json, mjcf_xml),
+                                                            cocontraction_pct_mvc, feedback))
+
+
+# the build of the study being validated or run in this context; None: a Dask
+# worker's task, which uses the process's own
+_ACTIVE: contextvars.ContextVar = contextvars.ContextVar("neuroelbow_study_models", default=None)
+WORKER_MODELS = StudyModels()
+
+
+def study_models(fn):
+    """Decorator: fn runs with a fresh StudyModels unless one is already active (a
+    replay's run inside the replay): a study's models (and their learned plans)
+    live as long as the call that builds them."""
+
+    @functools.wraps(fn)
+    def wrapped(*a, **kw):
+        if _ACTIVE.get() is not None:
+            return fn(*a, **kw)
+        token = _ACTIVE.set(StudyModels())
+        try:
+            return fn(*a, **kw)
+        finally:
+            _ACTIVE.reset(token)
+
+    return wrapped
+
+
+def active_models() -> StudyModels:
+    return _ACTIVE.get() or WORKER_MODELS
+
+
+def set_model(study, name):
+    """The model of parameter set name."""
+    return active_models().model(_params_key(study, name), study["mjcf"]["xml"])
+
+
+def condition_model(study, c):
+    if study["scenario"] == "flex":
+        return active_models().flex_model(_params_key(study, c["param_set"]), study["mjcf"]["xml"],
+                                          c["cocontraction_pct_mvc"], study["settings"]["feedback"])
+    return set_model(study, c["param_set"])
+
+
 def load_study(path, log=None) -> dict:
     """The study in a TOML file, validated (:func:`validate_study`): ParameterError
     (one line, naming the file and the value) on anything wrong.  log: called with a
@@ -144,6 +222,7 @@ def _named_or_file(v: str, base, base_dir) -> ModelParams:
     return load_params(str(p), base)
 
 
+@study_models
 def validate_study(data: dict, base_dir=".", log=None) -> dict:
     """The study, checked and normalised: every condition explicit (``conditions``, a
     list of {factor: value}), every parameter set as full parameters, the MJCF as
@@ -325,7 +404,7 @@ def _check_condition(study, c) -> dict:
 
     IsometricProtocol(trials=1, duration_s=s["duration_s"], discard_s=s["discard_s"],
                       cv_method=i["cv_method"]).validate(
-        _model(_params_key(study, c["param_set"]), study["mjcf"]["xml"]).plant.dt)
+        set_model(study, c["param_set"]).plant.dt)
     if i["excitation"] is not None and len(i["excitation"]) != 1 or \
             i["target_mvc_pct"] is not None and len(i["target_mvc_pct"]) != 1:
         raise ParameterError("an isometric condition has one level: give the levels as a list in [factors]")
@@ -356,36 +435,6 @@ def _records(rec, study) -> list:
             raise ParameterError(f"record {r!r} matches no condition of the study")
         out.update((ci, j) for ci in hits)
     return [list(x) for x in sorted(out)]
-
-
-# ======================================================================================
-# Models and conditions (cached per process: a Dask worker builds each once)
-# ======================================================================================
-def _params_key(study, name) -> str:
-    return json.dumps(study["param_sets"][name], sort_keys=True)
-
-
-@functools.lru_cache(maxsize=16)
-def _model(params_json: str, mjcf_xml: str):
-    from .model import Model
-
-    return Model(json.loads(params_json), mjcf_xml=mjcf_xml)
-
-
-def condition_model(study, c):
-    if study["scenario"] == "flex":
-        return _flex_model(_params_key(study, c["param_set"]), study["mjcf"]["xml"], c["cocontraction_pct_mvc"],
-                           study["settings"]["feedback"])
-    return _model(_params_key(study, c["param_set"]), study["mjcf"]["xml"])
-
-
-@functools.lru_cache(maxsize=64)
-def _flex_model(params_json: str, mjcf_xml: str, cocontraction_pct_mvc, feedback):
-    """A flexion condition's model (its co-contraction and feedback on the set's
-    controller), built once per process: the conditions of a long factor list share it."""
-    from .model import with_controller
-
-    return with_controller(_model(params_json, mjcf_xml), cocontraction_pct_mvc, feedback)
 
 
 def flex_parts(study, c):

@@ -40,7 +40,7 @@ LAYERS = [
     {"neuroelbow.control_kernels"},
     {"neuroelbow.pool", "neuroelbow.paramsets", "neuroelbow.jit"},
     # leaves: parameters, plain measures, files, terminal tables, progress, the version
-    {"neuroelbow.registry"},
+    {"neuroelbow.registry", "neuroelbow.build"},
     {"neuroelbow.params", "neuroelbow.measures", "neuroelbow.io", "neuroelbow.report", "neuroelbow.progress",
      "neuroelbow.version"},
 ]

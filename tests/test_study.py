@@ -87,8 +87,6 @@ def test_a_study_learns_each_plan_once(monkeypatch):
     learned = []
     orig = feedforward._learn_plan
     monkeypatch.setattr(feedforward, "_learn_plan", lambda *a: learned.append(1) or orig(*a))
-    monkeypatch.setattr(feedforward, "_PLAN_MEMO", {})
-    study_chunks._flex_inputs.cache_clear()  # conditions an earlier test's study built in this process
     study = S.validate_study({**FLEX, "factors": {**FLEX["factors"], "resistance_nm": [0.5, 1.0, 1.5, 2.0, 2.5]}})
     S.run_study(study, chunk_trials=3)
     assert len(learned) == 2 * 5 * 2  # speeds x resistances x fields, every one a different plan

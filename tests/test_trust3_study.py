@@ -301,7 +301,6 @@ def test_validation_checks_each_plan_once(monkeypatch):
     # the feasibility check's calls: full excitation along the plan's sampled lengths
     monkeypatch.setattr(K, "static_force", lambda e, lm, *a: (calls.append(e) if np.ndim(e) == 0 and e == 100.0
                                                                and np.ndim(lm) == 1 else None) or orig(e, lm, *a))
-    monkeypatch.setattr(flexion_inputs, "_FULL_FORCE_MEMO", {})
     res = [round(0.01 * i, 2) for i in range(60)]
     st = S.validate_study({"scenario": "flex", "trials": 2, "seed": 0, "factors": {"resistance_nm": res}})
     assert len(st["conditions"]) == 60
