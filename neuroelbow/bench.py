@@ -42,7 +42,7 @@ BENCH_EXCITATIONS = (5.0, 10.0, 20.0, 40.0, 60.0, 80.0, 100.0)
 def _mj_steps(fn, model_addr, data_addrs, nsteps):
     for i in K.prange(data_addrs.shape[0]):
         for _ in range(nsteps):
-            K._call_mj_step(fn, model_addr, data_addrs[i])
+            K.call_mj_step(fn, model_addr, data_addrs[i])
 
 
 def _best(f, repeat=3):

@@ -254,7 +254,11 @@ def signals_held():
         h.release()
 
 
-def _local_cluster(n: int):
+def local_cluster(n: int):
+    """(client, cluster): a Dask LocalCluster of n worker processes (one thread each) on
+    loopback, every port the kernel's pick, and its client.  start() calls it, as this
+    module's attribute, in its start thread: a hook for tests and embedders (replace it
+    to time or fake the start)."""
     import logging
 
     from distributed import Client, LocalCluster
@@ -297,7 +301,7 @@ def start(spec: str):
                 resource_tracker.ensure_running()
                 signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
             if kind == "local":
-                box["result"] = _local_cluster(where)
+                box["result"] = local_cluster(where)
             else:
                 from distributed import Client
 

@@ -253,7 +253,7 @@ def run(params: ModelParams, plant: Plant, keys: np.ndarray, nsteps: int, *,
     for k0 in range(0, int(nsteps), int(chunk_steps)):
         k1 = min(int(nsteps), k0 + int(chunk_steps))
         K.simulate(k0, k1, plant.dt, plant_in, muscles, st, control, out)
-        _check_warnings(trials.datas, k0, k1, plant.dt, skip=err[:, K.E_CODE] != K.ERR_NONE)
+        check_warnings(trials.datas, k0, k1, plant.dt, skip=err[:, K.E_CODE] != K.ERR_NONE)
         if progress is not None:
             progress(k1 / nsteps)
     bad = np.flatnonzero(err[:, K.E_CODE] != K.ERR_NONE)
@@ -284,7 +284,7 @@ def run(params: ModelParams, plant: Plant, keys: np.ndarray, nsteps: int, *,
     return RunResult(hist=hist, dt=plant.dt, detail=detail, keys=keys)
 
 
-def _check_warnings(datas, k0: int, k1: int, dt: float, skip) -> None:
+def check_warnings(datas, k0: int, k1: int, dt: float, skip) -> None:
     """Turn any MuJoCo warning a trial's MjData counted into a SimulationError naming
     the trial and the chunk (MuJoCo only counts warnings; it does not stop).  Trials
     the compiled loop already stopped (skip) report their own, earlier cause."""

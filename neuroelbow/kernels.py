@@ -87,7 +87,7 @@ SOURCES_SHA256 = {
 # Calling MuJoCo from compiled code
 # ========================================================================================
 @intrinsic
-def _call_mj_step(typingctx, fn_addr, model_addr, data_addr):
+def call_mj_step(typingctx, fn_addr, model_addr, data_addr):
     """Call ``void mj_step(const mjModel*, mjData*)`` given its address.  The address
     is a run-time value, so the compiled loop stays cacheable across processes."""
     sig = types.void(types.int64, types.int64, types.int64)
@@ -275,7 +275,7 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
             ctrl[0] = force[0]
             ctrl[1] = force[1]
             qfrc[0] = tres + (control.plan_ext[off + k] if control.plan_ext.size else 0.0)
-            _call_mj_step(plant.mj_step, plant.model, addrs[i, A_DATA])
+            call_mj_step(plant.mj_step, plant.model, addrs[i, A_DATA])
             hist[i, CH_F_FLEX, k] = force[0]
             hist[i, CH_F_EXT, k] = force[1]
             hist[i, CH_E_FLEX, k] = e[0]  # what the units received, the common input included

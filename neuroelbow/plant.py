@@ -47,12 +47,13 @@ def default_mjcf_path() -> Path:
     raise FileNotFoundError("neuroelbow's forearm.xml was not found beside the package")
 
 
-def _mj_step_address() -> int:
+def find_mj_step_address() -> int:
     """The C address of MuJoCo's ``mj_step``, from the library the mujoco package
     itself loaded.  Its extension module links libmujoco, so a symbol lookup in
     that module's handle finds ``mj_step`` among its dependencies (dlsym searches
     them), whatever the library file is called on this platform; the system's
-    libmujoco (ctypes.util.find_library) is the fallback."""
+    libmujoco (ctypes.util.find_library) is the fallback.  Looked up at each call;
+    mj_step_address() keeps the first answer."""
     import mujoco._functions as mjf
 
     cands = [getattr(mjf, "__file__", None), ctypes.util.find_library("mujoco")]
@@ -277,5 +278,5 @@ MJ_STEP_ADDRESS = None
 def mj_step_address() -> int:
     global MJ_STEP_ADDRESS
     if MJ_STEP_ADDRESS is None:
-        MJ_STEP_ADDRESS = _mj_step_address()
+        MJ_STEP_ADDRESS = find_mj_step_address()
     return MJ_STEP_ADDRESS

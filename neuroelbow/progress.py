@@ -12,7 +12,7 @@ import time
 # ======================================================================================
 # Progress
 # ======================================================================================
-class _Progress:
+class Progress:
     """progress=True: on a terminal, a tqdm bar on stderr (shown only for runs longer
     than 2 s); elsewhere (a batch job's log) one plain line on stderr at most every
     PLAIN_EVERY_S, so logs stay readable.  A callable: called with the fraction

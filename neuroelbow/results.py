@@ -47,8 +47,9 @@ def _flat_trial(t: dict) -> dict:
     return row
 
 
-def _flat(prefix_row: dict, measures: dict) -> dict:
-    """{"k": {"mean", "sd"}} -> {"k": mean, "k_sd": sd}, after prefix_row; a flexion's
+def flat_row(prefix_row: dict, measures: dict) -> dict:
+    """A run's measures as one table row, as every result's ``summary`` holds them (also
+    for a table built from a run's JSON): {"k": {"mean", "sd"}} -> {"k": mean, "k_sd": sd}, after prefix_row; a flexion's
     attribution becomes cv_speed_pct_<variant>[_sd] and noise_share_of_speed_variance[_sd]
     (and common_input_share_of_speed_variance[_sd] with a common input), and
     speed_variance_{common,trial_to_trial}_<variant>; the speed bands
@@ -157,7 +158,7 @@ class IsometricResult(_Result):
 
     @property
     def summary(self) -> list[dict]:
-        return [_flat({"level": i}, lv) for i, lv in enumerate(self.run["levels"])]
+        return [flat_row({"level": i}, lv) for i, lv in enumerate(self.run["levels"])]
 
     @property
     def per_trial(self) -> list[dict]:
@@ -196,7 +197,7 @@ class FlexionResult(_Result):
 
     @property
     def summary(self) -> list[dict]:
-        return [_flat(self._condition(), self.run["results"])]
+        return [flat_row(self._condition(), self.run["results"])]
 
     @property
     def per_trial(self) -> list[dict]:
@@ -230,7 +231,7 @@ class SweepResult(_Result):
     @property
     def summary(self) -> list[dict]:
         f = self.run["field"]
-        return [_flat({"speed_deg_s": c["speed_deg_s"], "resistance_nm": c["resistance_nm"], "field": f},
+        return [flat_row({"speed_deg_s": c["speed_deg_s"], "resistance_nm": c["resistance_nm"], "field": f},
                       c["results"]) for c in self.run["conditions"]]
 
     @property

@@ -36,7 +36,7 @@ from .model import Model, _meta, _model, load_params, with_controller
 from .movement import (DEFAULT_FIELD, DEFAULT_WINDOW_S, FIELDS, Field, FlexionPlan, build_inputs, check_inputs,
                        run_flexion)
 from .params import ParameterError, bad_value, compact
-from .progress import _Progress
+from .progress import Progress
 from .results import FlexionResult, IsometricResult, SweepResult
 
 # the API's parts: model (Model, load_params), inputs (the checks), results (the result
@@ -186,7 +186,7 @@ def flexion(model: Model | None = None, *, speed_deg_s: float = 5.0, amplitude_d
     run_model = with_controller(model, inputs["cocontraction_pct_mvc"], inputs["feedback"])
     plan, fld = _plan(inputs, inputs["speed_deg_s"]), _field(inputs, inputs["resistance_nm"])
     _check_condition(run_model, plan, fld, inputs["trials"], inputs["window_s"])
-    bar = _Progress(progress, plan.duration_s, f"flex {plan.speed_deg_s:g} deg/s")
+    bar = Progress(progress, plan.duration_s, f"flex {plan.speed_deg_s:g} deg/s")
     t0 = time.perf_counter()
     try:
         r, per, res = run_flexion(run_model.params, run_model.plant, plan, fld, trials=inputs["trials"],
@@ -247,7 +247,7 @@ def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0
     for c, (plan, fld) in parts.items():
         _check_condition(run_model, plan, fld, inputs["trials"], inputs["window_s"])
     total = sum(p.duration_s for p, _ in parts.values())
-    bar = _Progress(progress, total, f"sweep ({len(conds)} conditions)")
+    bar = Progress(progress, total, f"sweep ({len(conds)} conditions)")
     done_sim = 0.0
     t0 = time.perf_counter()
     results, per_trials, kept, interrupted = [], [], None, None

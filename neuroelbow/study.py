@@ -139,7 +139,9 @@ class _Bar:
             self.bar.close()
 
 
-def _fingerprint(study) -> str:
+def fingerprint(study) -> str:
+    """The identity of a normalised study (validate_study's output): the SHA-256 of its
+    canonical JSON, as study.json records it; --resume and replay compare it."""
     return hashlib.sha256(json.dumps(study, sort_keys=True).encode()).hexdigest()
 
 
@@ -209,7 +211,7 @@ def run_study(study, out=None, *, resume: bool = False, scheduler=None, chunk_tr
         _check_scheduler(scheduler)  # refused (or found not to answer) before anything is written
     given = None if chunk_trials is None else _int("chunk_trials", chunk_trials, lo=1)
     outp = Path(out) if out is not None else None
-    fp = _fingerprint(study)
+    fp = fingerprint(study)
     done = {}
     old = None
     if outp is not None:
@@ -445,7 +447,7 @@ def _run_analyses(study, outp, resume, client, threads, progress, log) -> dict:
         else:
             from distributed import as_completed
 
-            fp = _fingerprint(study)[:8]
+            fp = fingerprint(study)[:8]
             futs = {client.submit(A.condition_analysis, study, ci, threads, key=f"neuroelbow-analysis-{fp}-{ci}",
                                   pure=False, retries=2): ci for ci in todo}
             for fut in as_completed(futs):
@@ -509,7 +511,7 @@ def replay_study(directory, out=None, scheduler=None):
     except (KeyError, TypeError, AttributeError, ValueError, IndexError) as e:
         raise ParameterError(f"replay: {str(meta_p)!r}: its study is damaged or was edited ({e.__class__.__name__}: "
                              f"{e})") from None
-    if _fingerprint(study) != meta["fingerprint"]:
+    if fingerprint(study) != meta["fingerprint"]:
         raise ParameterError(f"replay: {str(meta_p)!r}: its study does not match its fingerprint (the file was "
                              f"edited); the tables are those of another study")
     # the recorded tables and recordings, read and checked before anything runs

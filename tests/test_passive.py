@@ -170,7 +170,7 @@ def test_the_q0_brake_is_the_paper_models_damping_and_the_passive_set_has_none(d
 def test_decomposition_is_in_the_flexion_result():
     """flex --impedance: results["damping_nms_per_rad"] beside results["impedance"],
     whose damping is its total; a sweep row carries the parts as columns."""
-    from neuroelbow.results import _flat
+    from neuroelbow.results import flat_row
 
     p = load_named("passive")
     plant = Plant.load(p.plant)
@@ -181,7 +181,7 @@ def test_decomposition_is_in_the_flexion_result():
     # the twin recorded in detail, a -pulse run beside it); the stand-alone probe gives the same fit
     assert MV.impedance(p, plant, PLAN5, MV.Field("load", 0.0), 3.0) == res["impedance"]
     assert d["unrecruited_units"] == 0.0
-    row = _flat({}, res)
+    row = flat_row({}, res)
     assert row["damping_nms_per_rad"] == d["total"]
     for k in MV.DAMPING_PARTS:
         assert row[f"damping_{k}_nms_per_rad"] == d[k]

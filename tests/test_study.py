@@ -7,6 +7,7 @@ tolerance would hide exactly the bugs these tests are for (a trial keyed by its
 position in the study, a plan row read at the wrong offset)."""
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -38,8 +39,14 @@ pool = { isi_cv = 0.15 }
 
 
 def frames_equal(a: pd.DataFrame, b: pd.DataFrame) -> bool:
-    """Same columns, same rows, every value identical (NaN where NaN, None where None)."""
-    return list(a.columns) == list(b.columns) and len(a) == len(b) and not S._frame_diffs("t", a, b)
+    """Same columns, same rows, every value identical (NaN where NaN, None where None);
+    written here, not taken from the replay's own comparison it checks."""
+    def same(u, v):
+        return (u is None and v is None) or (u is not None and v is not None and u == v) or (
+            isinstance(u, float) and isinstance(v, float) and math.isnan(u) and math.isnan(v))
+
+    return (list(a.columns) == list(b.columns) and len(a) == len(b)
+            and all(same(u, v) for c in a.columns for u, v in zip(a[c].tolist(), b[c].tolist())))
 
 
 @pytest.fixture(scope="module")

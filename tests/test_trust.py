@@ -27,7 +27,7 @@ from neuroelbow import kernels as K
 from neuroelbow import reference
 from neuroelbow.io import OutputError, Terminated, check_output, write_json_atomic
 from neuroelbow.params import PlantParams
-from neuroelbow.plant import Plant, _mj_step_address, default_mjcf_path
+from neuroelbow.plant import Plant, default_mjcf_path, find_mj_step_address
 
 QUICK_ISO = dict(trials=2, duration_s=0.3, discard_s=0.1, seed=0)
 
@@ -100,18 +100,20 @@ def test_new_files_follow_the_umask_and_overwrites_keep_their_mode(tmp_path, uma
 
 # --- 5: SIGTERM like Ctrl-C (the sweep's case: test_reproducibility) ------------------------------
 def test_interrupted_recording_leaves_no_temporary_file(tmp_path, model, monkeypatch):
-    import neuroelbow.viz.record as record
+    import rerun as rr
 
     iso = ne.isometric(model, excitation=[5.0], detail_trial=0, **QUICK_ISO)
     target = tmp_path / "r.rrd"
+    sent = []
 
-    def boom(*a, **k):
-        raise Terminated()  # SIGTERM arriving in the middle of logging
+    def boom(self, *a, **k):
+        sent.append(1)
+        raise Terminated()  # SIGTERM arriving in the middle of logging: its first columns
 
-    monkeypatch.setattr(record, "_log_world", boom)
+    monkeypatch.setattr(rr.RecordingStream, "send_columns", boom)
     with pytest.raises(Terminated):
         iso.record(target, detail="summary")
-    assert os.listdir(tmp_path) == []
+    assert sent and os.listdir(tmp_path) == []
 
 
 # --- 6: recording and output errors become one line --------------------------------------------
@@ -310,8 +312,8 @@ def test_any_mujoco_warning_stops_the_run(model):
     d, d2 = mujoco.MjData(model.plant.model), mujoco.MjData(model.plant.model)
     d2.warning[int(mujoco.mjtWarning.mjWARN_BADCTRL)].number = 1
     with pytest.raises(engine.SimulationError, match="trial 1: MuJoCo warned mjWARN_BADCTRL"):
-        engine._check_warnings([d, d2], 0, 1000, 0.001, skip=np.zeros(2, bool))
-    engine._check_warnings([d, d2], 0, 1000, 0.001, skip=np.array([False, True]))  # stopped trials: own cause
+        engine.check_warnings([d, d2], 0, 1000, 0.001, skip=np.zeros(2, bool))
+    engine.check_warnings([d, d2], 0, 1000, 0.001, skip=np.array([False, True]))  # stopped trials: own cause
 
 
 # --- 19: mj_step's address ------------------------------------------------------------------------
@@ -322,7 +324,7 @@ def test_mj_step_address_without_globbing_the_library(monkeypatch):
 
     monkeypatch.setattr(ctypes.util, "find_library", lambda name: None)
     monkeypatch.setattr(glob, "glob", lambda *a, **k: pytest.fail("globbed for the library"))
-    addr = _mj_step_address()
+    addr = find_mj_step_address()
     monkeypatch.undo()
     libs = sorted(glob.glob(os.path.join(os.path.dirname(mujoco.__file__), "libmujoco.so*")))
     if libs:
@@ -375,9 +377,9 @@ def test_runs_from_several_threads_take_turns(model):
 def test_long_flexions_print_progress(model, monkeypatch, capsys):
     """progress=True (what the CLI passes): in a log (stderr not a terminal) plain
     lines with the fraction simulated and the time left; every 30 s, here every chunk."""
-    from neuroelbow import scenarios
+    from neuroelbow.progress import Progress
 
-    monkeypatch.setattr(scenarios._Progress, "PLAIN_EVERY_S", 0.0)
+    monkeypatch.setattr(Progress, "PLAIN_EVERY_S", 0.0)
     ne.flexion(model, speed_deg_s=10, amplitude_deg=40, trials=1, progress=True)
     lines = [ln for ln in capsys.readouterr().err.splitlines() if "s simulated" in ln]
     assert len(lines) >= 3 and all("flex 10 deg/s:" in ln and "s left" in ln for ln in lines)

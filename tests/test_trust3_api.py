@@ -33,7 +33,8 @@ class Reached(Exception):
 
 @pytest.fixture
 def no_sim(monkeypatch):
-    """Every scenario's run (and the study engine's) raises Reached instead of simulating."""
+    """Every scenario's run (and the engine's, which a sweep's study engine runs on)
+    raises Reached instead of simulating."""
     seen = {}
 
     def reached(name):
@@ -44,7 +45,6 @@ def no_sim(monkeypatch):
 
     monkeypatch.setattr(S, "run_isometric", reached("isometric"))
     monkeypatch.setattr(S, "run_flexion", reached("flexion"))
-    monkeypatch.setattr(S, "_sweep_by_study", reached("sweep"))
     monkeypatch.setattr(ne.engine, "run", reached("engine"))
     return seen
 
@@ -82,15 +82,15 @@ def test_numpy_scalars_in_a_model_params_dict_are_plain_values():
 def test_numpy_bool_for_feedback_is_accepted(model, no_sim, monkeypatch):
     seen = {}
 
-    def check(run_model, *a, **k):
-        seen["model"] = run_model
+    def check(params, *a, **k):  # the last check before a flexion condition runs
+        seen["params"] = params
         raise Reached("check")
 
-    monkeypatch.setattr(S, "_check_condition", check)
+    monkeypatch.setattr(S, "check_inputs", check)
     for v in (np.True_, np.False_):
         with pytest.raises(Reached):
             ne.flexion(model, feedback=v, trials=np.int64(1), seed=np.int64(0))
-        assert seen["model"].params.controller.feedback is bool(v)
+        assert seen["params"].controller.feedback is bool(v)
     with pytest.raises(Reached):
         ne.flexion(model, attribution=np.False_, impedance=np.False_, trials=1)
 
@@ -306,7 +306,7 @@ def test_study_resume_does_not_write_through_a_symlink_out_of_out(tmp_path, stud
     is a symlink to a file elsewhere: the old resume wrote the new study.json there."""
     study = ne.load_study(study_file)
     elsewhere = tmp_path / "elsewhere.json"
-    text = json.dumps({"neuroelbow_study": ST.STUDY_FORMAT, "fingerprint": ST._fingerprint(study),
+    text = json.dumps({"neuroelbow_study": ST.STUDY_FORMAT, "fingerprint": ST.fingerprint(study),
                        "chunk_trials": 1, "status": "running"})
     elsewhere.write_text(text)
     d = tmp_path / "out"

@@ -157,10 +157,12 @@ def test_local_n_is_bounded_by_the_machine(tiny, tmp_path):
 def test_local_n_bound_in_the_api():
     most, why = __import__("neuroelbow.cluster", fromlist=["max_local_workers"]).max_local_workers()
     assert most >= 1 and why
-    assert S._scheduler_spec(f"local:{most}") == most
+    from neuroelbow.cluster import check_scheduler
+
+    assert check_scheduler(f"local:{most}") == ("local", most)
     for spec in (f"local:{most + 1}", "local:" + "9" * 5000):  # 5000 digits: past int()'s limit
         with pytest.raises(ne.ParameterError) as e:
-            S._scheduler_spec(spec)
+            check_scheduler(spec)
         assert f"at most local:{most}" in str(e.value) and "\n" not in str(e.value) and len(str(e.value)) < 200
 
 
@@ -250,7 +252,11 @@ def test_a_real_scheduler_address_runs_the_study(tiny):
                       dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False}) as cluster:
         addr = cluster.scheduler_address
         assert addr.startswith("tcp://127.0.0.1:")
-        S._check_scheduler(addr)
+        from neuroelbow.cluster import check_scheduler, probe_scheduler
+
+        kind, (host, port) = check_scheduler(addr)
+        assert kind == "tcp"
+        probe_scheduler(addr, host, port)  # answers as a Dask scheduler
         res = S.run_study(st, scheduler=addr)
     assert res.trials.equals(local.trials)
 
@@ -339,8 +345,6 @@ def test_a_cluster_started_after_ctrl_c_is_closed_by_start(monkeypatch):
     still ran, so start() found no cluster to close, and the one the thread went on to
     start was closed by distributed's exit hook with a traceback.  Here the start
     takes 1 s and Ctrl-C comes 0.2 s into it: the cluster started must be closed."""
-    import _thread
-
     from neuroelbow import cluster as C
 
     closed = []
@@ -356,8 +360,8 @@ def test_a_cluster_started_after_ctrl_c_is_closed_by_start(monkeypatch):
         time.sleep(1.0)
         return Fake("client"), Fake("cluster")
 
-    monkeypatch.setattr(C, "_local_cluster", slow_start)
-    timer = threading.Timer(0.2, _thread.interrupt_main)
+    monkeypatch.setattr(C, "local_cluster", slow_start)  # the start's public hook
+    timer = threading.Timer(0.2, os.kill, (os.getpid(), signal.SIGINT))  # Ctrl-C
     timer.start()
     try:
         with pytest.raises(KeyboardInterrupt):

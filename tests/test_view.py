@@ -85,60 +85,60 @@ def test_spawn_viewer_without_display_starts_nothing(monkeypatch):
         monkeypatch.delenv(v, raising=False)
     monkeypatch.setattr(viewer.subprocess, "Popen", lambda *a, **k: pytest.fail("a process was started"))
     with pytest.raises(viewer.ViewerError, match="no display.*view --web"):
-        viewer._spawn_viewer(None)
+        viewer.spawn_viewer(None)
 
 
 @pytest.mark.skipif(not LINUX, reason="an X display that is not there: Linux")
 def test_spawn_viewer_binds_loopback_and_fails_fast_on_a_dead_display(monkeypatch):
     """DISPLAY names no X server: the shipped viewer (bound to 127.0.0.1) starts, cannot
-    open its window and quits; _spawn_viewer says why in one line, at once (no hang), and
+    open its window and quits; spawn_viewer says why in one line, at once (no hang), and
     leaves nothing running or listening."""
     monkeypatch.setenv("DISPLAY", ":97")
-    port = viewer._free_port()
+    port = viewer.free_port()
     monkeypatch.setattr(viewer, "SPAWN_PORT", port)
-    started, real = [], viewer._start_rerun
+    started, real = [], viewer.start_rerun
 
     def start(args, **kw):
         started.append((real(args, **kw), args))
         return started[-1][0]
 
-    monkeypatch.setattr(viewer, "_start_rerun", start)
+    monkeypatch.setattr(viewer, "start_rerun", start)
     t0 = time.monotonic()
     with pytest.raises(viewer.ViewerError, match="exited at once.*X server"):
-        viewer._spawn_viewer(None)
+        viewer.spawn_viewer(None)
     assert time.monotonic() - t0 < 20
     (proc, args), = started
     assert [str(a) for a in args[:4]] == ["--bind", "127.0.0.1", "--port", str(port)]
-    assert proc.poll() is not None and not viewer._listening(port)
+    assert proc.poll() is not None and not viewer.is_listening(port)
 
 
 @pytest.mark.skipif(not LINUX, reason="reads /proc")
 def test_spawn_viewer_starts_a_detached_viewer_on_loopback_or_reuses_one(monkeypatch, tmp_path):
     """No display here, so the 'viewer' is the shipped binary as a headless gRPC server
-    (a wrapper adding --serve-grpc to the arguments _spawn_viewer gives it)."""
+    (a wrapper adding --serve-grpc to the arguments spawn_viewer gives it)."""
     monkeypatch.setenv("DISPLAY", ":97")
-    port = viewer._free_port()
+    port = viewer.free_port()
     monkeypatch.setattr(viewer, "SPAWN_PORT", port)
     wrapper = tmp_path / "rerun"
     wrapper.write_text(f'#!/bin/sh\nexec "{viewer.rerun_executable()}" --serve-grpc "$@"\n')
     wrapper.chmod(0o755)
     monkeypatch.setattr(viewer, "rerun_executable", lambda: wrapper)
-    started, real = [], viewer._start_rerun
+    started, real = [], viewer.start_rerun
 
     def start(args, **kw):
         started.append(real(args, **kw))
         return started[-1]
 
-    monkeypatch.setattr(viewer, "_start_rerun", start)
+    monkeypatch.setattr(viewer, "start_rerun", start)
     try:
-        assert viewer._spawn_viewer(None) == f"rerun+http://127.0.0.1:{port}/proxy"
+        assert viewer.spawn_viewer(None) == f"rerun+http://127.0.0.1:{port}/proxy"
         (proc,) = started
         assert proc.poll() is None and os.getsid(proc.pid) == proc.pid  # its own session: outlives the run
         assert listening([proc.pid]) == [("127.0.0.1", port)]
-        assert viewer._spawn_viewer(None) == f"rerun+http://127.0.0.1:{port}/proxy" and len(started) == 1  # reused
+        assert viewer.spawn_viewer(None) == f"rerun+http://127.0.0.1:{port}/proxy" and len(started) == 1  # reused
     finally:
         for proc in started:
-            viewer._stop(proc)
+            viewer.stop_rerun(proc)
 
 
 @pytest.mark.skipif(not LINUX, reason="an X display that is not there: Linux")
@@ -275,9 +275,9 @@ def test_view_web_serves_the_recording_on_loopback_and_stops_on_sigterm(rrd, tmp
 
 @pytest.mark.skipif(not LINUX, reason="reads /proc")
 def test_two_web_views_do_not_collide_and_stop_on_ctrl_c(rrd):
-    port = viewer._free_port()
-    while viewer._listening(port + 1):
-        port = viewer._free_port()
+    port = viewer.free_port()
+    while viewer.is_listening(port + 1):
+        port = viewer.free_port()
     a = start_view(rrd)
     b = start_view(rrd, "--port", str(port))
     try:

@@ -261,7 +261,8 @@ def test_spawn_streams_to_a_viewer(iso_run, plant, tmp_path, monkeypatch):
                     break
             assert time.monotonic() < t_end, "the gRPC server did not start"
             time.sleep(0.1)
-        monkeypatch.setattr(record, "_spawn_viewer", lambda rec: f"rerun+http://127.0.0.1:{port}/proxy")
+        # the viewer layer's hook for what spawn=True streams to (viewer.spawn_viewer)
+        monkeypatch.setattr(viewer, "spawn_viewer", lambda rec: f"rerun+http://127.0.0.1:{port}/proxy")
         assert record.write_recording(None, scenario="isometric", res=res, trial=0, plant=plant,
                                       mvc_force_n=out["mvc_force_n"], info=out, detail="summary",
                                       spawn=True) is None

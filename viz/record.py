@@ -56,7 +56,7 @@ from neuroelbow.measures import lowpass_speed
 from . import viewer as _viewer
 from .kinematics import (_R_MAX_M, _R_MIN_M, _body_name, _geom_axis, _kinematics, _mat2quat,  # noqa: F401
                          _relative_pose, _transform_points, _xyzw, body_poses, muscle_attachments, site_position)
-from .viewer import (APPLICATION_ID, RecordingNotFoundError, ViewerError, _spawn_viewer,  # noqa: F401
+from .viewer import (APPLICATION_ID, RecordingNotFoundError, ViewerError,  # noqa: F401
                      open_recording, rerun_executable, wait_viewer)
 
 rr = rrb = None  # rerun and rerun.blueprint: imported on first use, by _rerun()
@@ -403,7 +403,7 @@ def write_recording(path, *, scenario: str, res, trial: int, plant, mvc_force_n:
             if tmp is not None:
                 sinks.append(rr.FileSink(tmp))
             if spawn:
-                sinks.append(rr.GrpcSink(_spawn_viewer(rec)))
+                sinks.append(rr.GrpcSink(_viewer.spawn_viewer(rec)))
             rec.set_sinks(*sinks)
 
             held = bool(np.any(ch("holding_torque_nm") != 0.0))

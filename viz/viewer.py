@@ -83,8 +83,9 @@ class ViewerError(OSError):
     """The rerun viewer (or the web viewer's server) could not start, or failed; one line."""
 
 
-def _free_port(avoid=()) -> int:
-    """A TCP port nothing listens on at 127.0.0.1 (the kernel's pick), not in avoid."""
+def free_port(avoid=()) -> int:
+    """A TCP port nothing listens on at 127.0.0.1 (the kernel's pick), not in avoid.
+    Public for tests and embedders that start a viewer or server of their own."""
     import socket
 
     while True:
@@ -95,7 +96,8 @@ def _free_port(avoid=()) -> int:
             return port
 
 
-def _listening(port: int) -> bool:
+def is_listening(port: int) -> bool:
+    """Whether something accepts TCP connections on 127.0.0.1:port (within 1 s)."""
     import socket
 
     with socket.socket() as s:
@@ -130,14 +132,18 @@ def _die_with_parent():
     return preexec
 
 
-def _start_rerun(args, *, detach: bool = False, die_with_parent: bool = False) -> subprocess.Popen:
+def start_rerun(args, *, detach: bool = False, die_with_parent: bool = False) -> subprocess.Popen:
     """The shipped `rerun` binary with args; stdin and stdout closed, its stderr kept in an
     unlinked temporary file (for the reason if it fails; rerun's INFO lines are off unless
     RUST_LOG says otherwise).  detach=True: a session of its own (POSIX), so the viewer
     outlives this process and a later Ctrl-C in this terminal (as rr.spawn's viewer does).
     die_with_parent=True: it is sent SIGTERM when this process (the thread that started
     it) ends, even by SIGKILL (Linux: PR_SET_PDEATHSIG), so a server cannot be left
-    listening."""
+    listening.
+
+    The one place this module starts a rerun process, looked up as a module attribute
+    at each call: a hook for tests and embedders (wrap it to see, or change, what is
+    started)."""
     import tempfile
 
     env = dict(os.environ, RERUN_APP_ONLY="true")  # as rr.spawn: just the app (no analytics prompt)
@@ -177,8 +183,9 @@ def _rerun_error(proc) -> str:
     return lines[-1][:300] if lines else ""
 
 
-def _stop(proc, timeout_s: float = 5.0) -> None:
-    """Stop a rerun process started here: SIGTERM, then SIGKILL if it is still there after timeout_s."""
+def stop_rerun(proc, timeout_s: float = 5.0) -> None:
+    """Stop a rerun process started here (start_rerun): SIGTERM, then SIGKILL if it is
+    still there after timeout_s."""
     if proc.poll() is None:
         proc.terminate()
         try:
@@ -206,7 +213,7 @@ def _wait_listening(proc, ports, what: str, *, settle_s: float = 0.0) -> None:
             why = _rerun_error(proc)
             raise ViewerError(f"{what} exited at once (status {proc.returncode})" + (f": {why}" if why else ""))
         if pending:
-            pending = [p for p in pending if not _listening(p)]
+            pending = [p for p in pending if not is_listening(p)]
             if pending and time.monotonic() > t_end:
                 raise ViewerError(f"{what} did not listen on {LOOPBACK}:{pending[0]} within {VIEWER_START_S:g} s")
         if not pending:
@@ -240,7 +247,7 @@ def _sigterm_raises():
         signal.signal(signal.SIGTERM, previous)
 
 
-def _spawn_viewer(rec) -> str:
+def spawn_viewer(rec) -> str:
     """A native Rerun viewer for a live stream; returns the gRPC URL to stream to.
 
     Reuses a viewer already listening on 127.0.0.1:SPAWN_PORT, else starts the binary
@@ -249,20 +256,24 @@ def _spawn_viewer(rec) -> str:
     of its own so that it stays open after the run, as rr.spawn's does.  Waits in Python
     (Ctrl-C and SIGTERM work) until it listens and stays up; ViewerError (nothing left
     running) if there is no display (display_available), if it exits at once or does
-    not listen within VIEWER_START_S.  rec (the stream) is connected by the caller."""
+    not listen within VIEWER_START_S.  rec (the stream) is connected by the caller.
+
+    What neuroelbow.viz.record.write_recording(spawn=True) calls, as this module's
+    attribute: a hook for tests and embedders (replace it to stream to a viewer or gRPC
+    server of their own)."""
     url = f"rerun+http://{LOOPBACK}:{SPAWN_PORT}/proxy"
     if not display_available():
         raise ViewerError(NO_DISPLAY)
-    if _listening(SPAWN_PORT):
+    if is_listening(SPAWN_PORT):
         return url
-    proc = _start_rerun(["--bind", LOOPBACK, "--port", SPAWN_PORT, "--expect-data-soon", "--memory-limit", "75%"],
+    proc = start_rerun(["--bind", LOOPBACK, "--port", SPAWN_PORT, "--expect-data-soon", "--memory-limit", "75%"],
                         detach=True)
     try:
         with _sigterm_raises():
             # a viewer that cannot open its window listens first and quits just after
             _wait_listening(proc, [SPAWN_PORT], "the rerun viewer", settle_s=0.5)
     except BaseException:
-        _stop(proc)
+        stop_rerun(proc)
         raise
     finally:
         _close_log(proc)  # the detached viewer keeps its own stderr
@@ -332,14 +343,14 @@ def _serve_web(p: Path, store, port: int | None) -> subprocess.Popen:
     for attempt in range(attempts):
         if port is not None:
             web_port, grpc_port = int(port), int(port) + 1
-            busy = [q for q in (web_port, grpc_port) if _listening(q)]
+            busy = [q for q in (web_port, grpc_port) if is_listening(q)]
             if busy:
                 raise ViewerError(f"port {busy[0]} of {LOOPBACK} is in use (the web viewer needs port "
                                   f"{web_port} for HTTP and {grpc_port} for the recording)")
         else:
-            grpc_port = _free_port()
-            web_port = _free_port(avoid={grpc_port})
-        proc = _start_rerun(["--bind", LOOPBACK, "--port", grpc_port, "--web-viewer-port", web_port, "--serve-web"],
+            grpc_port = free_port()
+            web_port = free_port(avoid={grpc_port})
+        proc = start_rerun(["--bind", LOOPBACK, "--port", grpc_port, "--web-viewer-port", web_port, "--serve-web"],
                             die_with_parent=True)  # never left listening by a killed `view --web`
         try:
             with _sigterm_raises():
@@ -347,7 +358,7 @@ def _serve_web(p: Path, store, port: int | None) -> subprocess.Popen:
             break
         except BaseException as e:
             exited = proc.poll() is not None
-            _stop(proc)
+            stop_rerun(proc)
             _close_log(proc)
             if not (isinstance(e, ViewerError) and exited and attempt + 1 < attempts):
                 raise
@@ -378,7 +389,7 @@ def open_recording(path, *, web: bool = False, wait: bool = False, port: int | N
     else:
         if not display_available():
             raise ViewerError(NO_DISPLAY)
-        proc = _start_rerun(["--bind", LOOPBACK, "--port", 0, p])  # port 0: a free one
+        proc = start_rerun(["--bind", LOOPBACK, "--port", 0, p])  # port 0: a free one
     if wait:
         wait_viewer(proc)
     return proc
@@ -411,7 +422,7 @@ def wait_viewer(proc) -> int:
             raise ViewerError(f"the rerun viewer exited with status {rc}" + (f": {why}" if why else ""))
         return 0
     finally:
-        _stop(proc)
+        stop_rerun(proc)
         if pusher is not None:
             pusher["thread"].join(timeout=5)  # its stream fails at once once the server is gone
         _close_log(proc)
