@@ -171,7 +171,7 @@ def _imposed_ramp(params, dt, speed_m_s, e=10.0, hold=0.05, ramp=0.30):
     return F[::int(round(1e-3 / dt))], rte[0] <= e, z, f / fiso
 
 
-@pytest.mark.parametrize("speed_deg_s", [20, 29])
+@pytest.mark.parametrize("speed_deg_s", [pytest.param(20, marks=pytest.mark.slow), 29])
 def test_eccentric_force_converges_with_the_time_step(speed_deg_s):
     """l_mtc lengthened at 20 and 29 deg/s (r = 0.04 m: 0.014 and 0.020 m/s) with 31 of
     60 units recruited (E = 10): every unit eccentric, the resting ones stiff
@@ -247,6 +247,7 @@ def _per_trial(r, key):
     return np.array([t[key] for t in r.run["per_trial"]])
 
 
+@pytest.mark.slow
 def test_flexion_20deg_s_time_step_within_sampling_error(flexion_two_steps):
     """Halving the step (1 -> 0.5 ms, muscles and MuJoCo) changes the N_FLEX-trial mean
     speed CV and mean speed by less than twice their own standard error.
@@ -290,6 +291,7 @@ def _recruitments(hist, rte):
     return np.stack([(np.diff(o.astype(np.int8), axis=0) == 1).sum(axis=0) for o in on])
 
 
+@pytest.mark.slow
 def test_flexion_20deg_s_each_trial_converged_at_1ms(flexion_two_steps):
     """Each trial's speed CV within 1 % and mean speed within 0.2 % between 1 and
     0.5 ms: what a step converged at 1 ms gives with the same noise draws.  Why

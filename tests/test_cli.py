@@ -72,6 +72,7 @@ FLEX_KEYS = {"cv_speed_pct", "mean_speed_deg_s", "speed_peaks_per_s", "sparc", "
              "final_angle_error_deg", "mean_flexor_force_n", "mean_flexor_mvc_pct"}
 
 
+@pytest.mark.slow
 def test_flex_and_sweep_json_shape(tmp_path):
     p = run_cli("flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "2", "--json", "f.json", cwd=tmp_path)
     assert p.returncode == 0, p.stderr
@@ -122,6 +123,7 @@ def test_bad_flex_input_is_one_line_exit_2(tmp_path, args, needle):
     assert len(p.stderr.strip().splitlines()) == 1, p.stderr
 
 
+@pytest.mark.slow
 def test_rrd_flags_write_verified_recordings(tmp_path):
     """--rrd on isometric, flex and sweep writes a recording that rerun's own verifier accepts."""
     import shutil

@@ -242,6 +242,7 @@ def _docsgen():
 SAMPLE = 8
 
 
+@pytest.mark.slow
 def test_catalogue_shows_what_the_command_prints(outcomes, workdir):
     """The in-process run (cli.main: this module's cases and the documentation's
     catalogue) is what a user sees: on a sample of the cases (every subcommand among

@@ -61,6 +61,7 @@ def test_flexion_recording(tmp_path):
     assert "CV of speed (%)" in p.stdout and "mean flexor force (N)" in p.stdout, p.stdout
 
 
+@pytest.mark.slow
 def test_sweep_dataframe(tmp_path):
     import pandas as pd
 
@@ -104,6 +105,7 @@ def test_every_example_documents_how_to_run_it(name):
     assert '"--out"' in text and '"--quick"' in text, name
 
 
+@pytest.mark.slow
 def test_slow_flexion_question(tmp_path):
     """The README's sweep, --quick: every sweep's JSON and the tables, with the
     attribution and the impedance in them."""
@@ -118,6 +120,7 @@ def test_slow_flexion_question(tmp_path):
     assert md.count("| 5 | 0 |") == 3 and "### viscous" in md and "### mechanisms" in md  # load, viscous, mechanisms
 
 
+@pytest.mark.slow
 def test_feedforward_tracking(tmp_path):
     """The README's tracking table, --quick: one speed, two levels, three fields."""
     p, out = run_example("feedforward_tracking.py", tmp_path)

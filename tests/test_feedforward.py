@@ -26,7 +26,7 @@ def _open_loop(params, feedforward="dynamic"):
                                                               feedforward=feedforward))
 
 
-@pytest.mark.parametrize("speed", [2.0, 20.0])
+@pytest.mark.parametrize("speed", [pytest.param(2.0, marks=pytest.mark.slow), 20.0])  # 2 deg/s over 70 deg: the longest plans
 @pytest.mark.parametrize("field", [mv.Field("load", 4.0), mv.Field("viscous", 4.0)], ids=["load", "viscous"])
 def test_feedforward_alone_tracks_the_plan(params, plant, speed, field):
     plan = mv.FlexionPlan(start_deg=50, amplitude_deg=70, speed_deg_s=speed)

@@ -165,6 +165,7 @@ def test_impedance_probe_sees_a_viscous_field(model):
     assert damped["damping_nms_per_rad"] - base["damping_nms_per_rad"] == pytest.approx(4.0, rel=0.05)
 
 
+@pytest.mark.slow
 def test_mechanisms_are_off_by_default_and_do_what_they_say(model):
     """(a) co-contraction rising with load: both muscles' co-contraction force is
     f_cc + gain x the agonist's load force (R / r at constant speed), and the

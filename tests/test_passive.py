@@ -187,6 +187,7 @@ def test_decomposition_is_in_the_flexion_result():
         assert row[f"damping_{k}_nms_per_rad"] == d[k]
 
 
+@pytest.mark.slow
 def test_passive_set_flexion_at_2_deg_s_finishes_and_tracks():
     """The passive set's 2 deg/s flexion, 50 -> 120 deg, 4 trials with the paper's
     ISI noise and feedback gains: every trial finishes inside the joint's range (a

@@ -54,6 +54,7 @@ def _isi_sequence(params, e, unit, seconds, seed=3):
     return np.diff(times)
 
 
+@pytest.mark.slow
 def test_isi_cv_is_0p2(params):
     """Empirical ISI CV at constant E.  Unit 10 at E = 20 fires at
     1.36 (20 - RTE10) + 8 = 33.3 pps; 60 s give ~2000 ISIs.  The sampling SD of a

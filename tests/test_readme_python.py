@@ -59,6 +59,7 @@ def test_the_guide_has_the_walk_through():
     assert len(blocks) >= 4, f"expected the walk-through's blocks, found {len(blocks)}"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("page", [p for p in GUIDE if "```python" in p.read_text()], ids=lambda p: p.name)
 def test_guide_python_blocks_run(page, tmp_path):
     run_blocks(python_blocks(page.read_text()), tmp_path, f"docs/guide/{page.name}")

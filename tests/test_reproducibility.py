@@ -20,7 +20,8 @@ def cli(*args, cwd):
 
 @pytest.mark.parametrize("args", [
     ["isometric", "--target-mvc", "5", "--trials", "2", "--duration", "1", "--discard", "0.5", "--seed", "4"],
-    ["flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "2", "--resistance", "0.5", "--seed", "3"],
+    pytest.param(["flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "2", "--resistance", "0.5",
+                  "--seed", "3"], marks=pytest.mark.slow),
 ])
 def test_replay_from_own_json_is_identical(tmp_path, args):
     (tmp_path / "p.toml").write_text("[muscle]\ntau_act_s = 0.07\n[pool]\nisi_cv = 0.15\n")
@@ -44,6 +45,7 @@ def test_replay_from_own_json_is_identical(tmp_path, args):
     assert c["params"] == a["params"] and c.get("results", c.get("levels")) == a.get("results", a.get("levels"))
 
 
+@pytest.mark.slow
 def test_replay_detects_a_changed_number(tmp_path):
     p = cli("flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "1", "--json", "run.json", cwd=tmp_path)
     assert p.returncode == 0, p.stderr

@@ -83,6 +83,7 @@ def test_mixed_condition_batches_equal_each_flexion_alone(flex_study, flex_local
     assert row["mean_speed_deg_s"] == m["mean"] and row["mean_speed_deg_s_sd"] == m["sd"]
 
 
+@pytest.mark.slow
 def test_a_study_learns_each_plan_once(monkeypatch):
     """The up-front check refuses what the muscles cannot carry without learning the
     feed-forward (movement.check_inputs), and the plans outlive the chunks that mix
@@ -199,6 +200,7 @@ def test_resume_refuses_another_study(tmp_path, flex_study):
         S.run_study(small, out)
 
 
+@pytest.mark.slow
 def test_dask_local2_equals_local(flex_study, flex_local):
     """Chunks sent to a LocalCluster of 2 worker processes (loopback only) give the
     local run's tables; the workers load the compiled kernel from numba's cache
@@ -228,6 +230,7 @@ def test_bad_study_is_refused_up_front(data, needle):
     assert needle in str(e.value) and "\n" not in str(e.value)
 
 
+@pytest.mark.slow
 def test_a_dead_worker_loses_only_its_chunk(flex_study, flex_local):
     """SIGKILL one of local:2's worker processes after the first chunk: Dask runs the
     chunks it held again elsewhere (its nanny restarts it), and the tables are the

@@ -245,6 +245,7 @@ def test_draw_kinds_use_disjoint_index_ranges():
 
 
 # --- 16: the MJCF's content -----------------------------------------------------------------------
+@pytest.mark.slow
 def test_json_records_the_mjcf_and_replays_from_anywhere(tmp_path, model):
     a, b = tmp_path / "a", tmp_path / "b"
     a.mkdir(), b.mkdir()

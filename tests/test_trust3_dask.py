@@ -109,6 +109,7 @@ def hold(port):
     return None
 
 
+@pytest.mark.slow
 def test_local_cluster_runs_with_8786_and_8787_taken(tiny, tmp_path):
     """dashboard_address=None made Dask's HTTP server bind 8787 (then 'Port 8787 is
     already in use' and another port, or a failed start): now every port is a free one
@@ -201,7 +202,7 @@ def servers():
 
 
 @pytest.mark.parametrize("kind, needle", [
-    ("http-server", "sent no Dask handshake within"),
+    pytest.param("http-server", "sent no Dask handshake within", marks=pytest.mark.slow),  # waits out the timeout
     ("answers-400", "answered b'HTTP/1.1'"),
     ("http-scheme", "is not a Dask scheduler's address (http://)"),
     ("inproc", "is not a Dask scheduler's address (inproc://)"),
@@ -427,6 +428,7 @@ def rrd(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not LINUX, reason="reads /proc; PR_SET_PDEATHSIG is Linux's")
 def test_sigkill_of_view_web_takes_its_rerun_server_with_it(rrd):
     """SIGKILL (no handler runs) of `view --web` left `rerun --serve-web` listening on

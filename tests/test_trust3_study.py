@@ -137,6 +137,7 @@ def _cli(*args, **kw):
                             stderr=subprocess.PIPE, text=True, **kw)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
 def test_interrupted_the_moment_the_recorded_chunks_part_appears(tmp_path, sig, capsys):
     """SIGTERM / SIGKILL as soon as the part of the chunk holding the recorded trial
