@@ -235,5 +235,5 @@ def test_the_checker_lets_pass(source):
 
 def test_the_package_privates_are_found(defined):
     """The instance check's set holds the package's private functions, module globals and
-    `self._x` attributes (bench's own helper `_best` among them)."""
-    assert {"_best", "_PLAN_MEMO"} <= defined and not any(n.startswith("__") for n in defined)
+    `self._x` attributes (bench's own helpers `_best` and `_mj_steps`, a self._previous)."""
+    assert {"_best", "_mj_steps", "_previous"} <= defined and not any(n.startswith("__") for n in defined)
