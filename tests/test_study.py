@@ -7,6 +7,7 @@ tolerance would hide exactly the bugs these tests are for (a trial keyed by its
 position in the study, a plan row read at the wrong offset)."""
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -38,8 +39,14 @@ pool = { isi_cv = 0.15 }
 
 
 def frames_equal(a: pd.DataFrame, b: pd.DataFrame) -> bool:
-    """Same columns, same rows, every value identical (NaN where NaN, None where None)."""
-    return list(a.columns) == list(b.columns) and len(a) == len(b) and not S._frame_diffs("t", a, b)
+    """Same columns, same rows, every value identical (NaN where NaN, None where None);
+    written here, not taken from the replay's own comparison it checks."""
+    def same(u, v):
+        return (u is None and v is None) or (u is not None and v is not None and u == v) or (
+            isinstance(u, float) and isinstance(v, float) and math.isnan(u) and math.isnan(v))
+
+    return (list(a.columns) == list(b.columns) and len(a) == len(b)
+            and all(same(u, v) for c in a.columns for u, v in zip(a[c].tolist(), b[c].tolist())))
 
 
 @pytest.fixture(scope="module")
@@ -76,6 +83,7 @@ def test_mixed_condition_batches_equal_each_flexion_alone(flex_study, flex_local
     assert row["mean_speed_deg_s"] == m["mean"] and row["mean_speed_deg_s_sd"] == m["sd"]
 
 
+@pytest.mark.slow
 def test_a_study_learns_each_plan_once(monkeypatch):
     """The up-front check refuses what the muscles cannot carry without learning the
     feed-forward (movement.check_inputs), and the plans outlive the chunks that mix
@@ -190,6 +198,7 @@ def test_resume_refuses_another_study(tmp_path, flex_study):
         S.run_study(small, out)
 
 
+@pytest.mark.slow
 def test_dask_local2_equals_local(flex_study, flex_local):
     """Chunks sent to a LocalCluster of 2 worker processes (loopback only) give the
     local run's tables; the workers load the compiled kernel from numba's cache
@@ -219,6 +228,7 @@ def test_bad_study_is_refused_up_front(data, needle):
     assert needle in str(e.value) and "\n" not in str(e.value)
 
 
+@pytest.mark.slow
 def test_a_dead_worker_loses_only_its_chunk(flex_study, flex_local):
     """SIGKILL one of local:2's worker processes after the first chunk: Dask runs the
     chunks it held again elsewhere (its nanny restarts it), and the tables are the
