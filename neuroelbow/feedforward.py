@@ -326,7 +326,7 @@ def cocontraction_schedule(params, plant, theta, w, tau, cc, span_pct, dt=None, 
 
 
 def _dynamic_plan(params, plant, theta, w, tau, cc, b_ext=0.0):
-    """_learn_plan, kept on the plant (plant.derived.plans): the attribution variants,
+    """learn_plan, kept on the plant (plant.derived.plans): the attribution variants,
     the impedance twins and a sweep's repeated cells reuse the feed-forward of the
     same plan.  The key is everything the internal model reads (not the ISI noise or
     the feedback)."""
@@ -337,7 +337,7 @@ def _dynamic_plan(params, plant, theta, w, tau, cc, b_ext=0.0):
     for a in (theta, w, tau, np.broadcast_to(cc, tau.shape), np.broadcast_to(b_ext, tau.shape)):
         h.update(np.ascontiguousarray(a, float).tobytes())
     key = (ident, plant.dt, plant.moment_arms_m, h.hexdigest())
-    E, info = plant.derived.plans.get(key, lambda: _learn_plan(params, plant, theta, w, tau, cc, b_ext))
+    E, info = plant.derived.plans.get(key, lambda: learn_plan(params, plant, theta, w, tau, cc, b_ext))
     return E.copy(), dict(info)
 
 
@@ -348,7 +348,7 @@ def _dynamic_plan(params, plant, theta, w, tau, cc, b_ext=0.0):
 FF_LEARN_DT_S = 1e-3
 
 
-def _learn_plan(params, plant, theta, w, tau, cc, b_ext=0.0):
+def learn_plan(params, plant, theta, w, tau, cc, b_ext=0.0):
     """controller.feedforward = "dynamic": each muscle's force (its co-contraction
     plus its share of the plan's torque) turned into excitations by the internal
     model, at FF_LEARN_DT_S: along the co-contraction schedule

@@ -15,7 +15,7 @@ from .flexion_plan import Field, FIELDS, FlexionPlan
 from .feedforward import _dynamic_plan, inverse_table, _lmtc, _muscle_forces
 
 
-def _plan_forces(params, plant, plan: FlexionPlan, field: Field):
+def plan_forces(params, plant, plan: FlexionPlan, field: Field):
     """The plan sampled at plant.dt and what it asks of the muscles: (theta, w, tau,
     f_cc, load, cc), the planned torque (N m), the co-contraction force (N), the
     agonist's force above it (N) and each muscle's co-contraction along the plan."""
@@ -33,7 +33,7 @@ def _plan_forces(params, plant, plan: FlexionPlan, field: Field):
 def check_inputs(params, plant, plan: FlexionPlan, field: Field) -> None:
     """What build_inputs refuses, without learning the feed-forward: a plan whose
     torque either muscle cannot deliver at full excitation (ParameterError)."""
-    theta, _, tau, _, _, cc = _plan_forces(params, plant, plan, field)
+    theta, _, tau, _, _, cc = plan_forces(params, plant, plan, field)
     _check_feasible(params, plant, theta, tau, cc, field)
 
 
@@ -42,7 +42,7 @@ def build_inputs(params, plant, plan: FlexionPlan, field: Field, *, ext_torque=N
     one source of the controller's constants).  Refuses a plan the muscles cannot
     carry out: a torque beyond what either muscle delivers at full excitation."""
     ctl = params.controller
-    theta, w, tau, f_cc, load, cc = _plan_forces(params, plant, plan, field)
+    theta, w, tau, f_cc, load, cc = plan_forces(params, plant, plan, field)
     table, grid, fmax_static = inverse_table(params, plant)
     # the mechanisms, off by default (empty rows: the kernel uses f_cc and gain 1)
     plan_cc = cc if ctl.cocontraction_load_gain > 0 else np.zeros(0)

@@ -86,9 +86,9 @@ def test_levels_learned_side_by_side_equal_the_sequential_learning(params, plant
     # the threads, or results gathered out of order, would change it)
     plan, fld = mv.FlexionPlan(speed_deg_s=20.0, amplitude_deg=40.0, start_deg=50.0), mv.Field("load", 1.0)
     from neuroelbow import feedforward as ff
-    from neuroelbow.flexion_inputs import _plan_forces
+    from neuroelbow.flexion_inputs import plan_forces
 
-    theta, w, tau, f_cc, load, cc = _plan_forces(params, plant, plan, fld)
+    theta, w, tau, f_cc, load, cc = plan_forces(params, plant, plan, fld)
     span = params.controller.cocontraction_span_pct
     pools = []
     real = ff.ThreadPoolExecutor

@@ -32,17 +32,9 @@ PACKAGE_DIRS = (ROOT / "neuroelbow", ROOT / "viz")  # viz/ is installed as neuro
 PACKAGE = "neuroelbow"
 NAMEDTUPLE_API = {"_replace", "_fields", "_asdict", "_make", "_field_defaults"}
 
-# The lead's parallel refactor (issue 21 item 1: the model holds the learned plans, no
-# module-level caches) removes these; until it lands they are the only private names
-# tests may use.  Each entry: (test file, private name).  EMPTY THIS LIST when it lands.
-ALLOWED = {
-    ("test_study.py", "_learn_plan"),       # counts plan learning: feedforward's plan memo
-    ("test_study.py", "_PLAN_MEMO"),        # empties the module-level plan memo
-    ("test_study.py", "_flex_inputs"),      # clears study_chunks' lru_cache (same block)
-    ("test_trust3_study.py", "_FULL_FORCE_MEMO"),  # flexion_inputs' module-level memo
-    ("test_feedforward.py", "_plan_forces"),       # flexion_inputs' plan-force helper
-    ("test_passive.py", "_plan_forces"),
-}
+# (test file, private name) pairs a test may use, each with its reason; empty since the
+# build step (plant.derived) replaced the module-level memos the tests had to clear
+ALLOWED: set = set()
 
 
 def is_private(name: str) -> bool:

@@ -79,10 +79,10 @@ def test_passive_joint_is_the_mujoco_joint_and_the_plan_compensates_it():
     assert np.allclose(plant.spring_torque_nm(th), -2.0 * (th - math.pi / 2))
     assert np.all(base.spring_torque_nm(th) == 0.0)
     plan, field = MV.FlexionPlan(start_deg=50, amplitude_deg=70, speed_deg_s=2.0), MV.Field("load", 0.0)
-    from neuroelbow.flexion_inputs import _plan_forces
+    from neuroelbow.flexion_inputs import plan_forces
 
-    theta, w, tau, *_ = _plan_forces(p, plant, plan, field)
-    _, _, tau0, *_ = _plan_forces(ModelParams(), base, plan, field)
+    theta, w, tau, *_ = plan_forces(p, plant, plan, field)
+    _, _, tau0, *_ = plan_forces(ModelParams(), base, plan, field)
     assert np.allclose(tau - tau0, 0.2 * w + 2.0 * (theta - math.pi / 2), atol=1e-12)
 
 

@@ -87,14 +87,14 @@ def test_mixed_condition_batches_equal_each_flexion_alone(flex_study, flex_local
 def test_a_study_learns_each_plan_once(monkeypatch):
     """The up-front check refuses what the muscles cannot carry without learning the
     feed-forward (movement.check_inputs), and the plans outlive the chunks that mix
-    conditions (the memo is bounded by bytes, not by a count of 8): each distinct plan
+    conditions (the plant's store of plans, plant.derived.plans, is bounded by bytes, not by a count of 8): each distinct plan
     is learned once.  Before, the example study learned its 10 plans 40 times (47 s of
     its 35 s run on 2 cores, the checks included)."""
     from neuroelbow import feedforward
 
     learned = []
-    orig = feedforward._learn_plan
-    monkeypatch.setattr(feedforward, "_learn_plan", lambda *a: learned.append(1) or orig(*a))
+    orig = feedforward.learn_plan
+    monkeypatch.setattr(feedforward, "learn_plan", lambda *a: learned.append(1) or orig(*a))
     study = S.validate_study({**FLEX, "factors": {**FLEX["factors"], "resistance_nm": [0.5, 1.0, 1.5, 2.0, 2.5]}})
     S.run_study(study, chunk_trials=3)
     assert len(learned) == 2 * 5 * 2  # speeds x resistances x fields, every one a different plan
