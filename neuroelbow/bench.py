@@ -32,7 +32,7 @@ from . import kernels as K
 from .isometric import IsometricProtocol, run_isometric
 from .movement import build_inputs, realtime_flexion_inputs
 from .params import ModelParams
-from .plant import Plant, mj_step_address
+from .plant import Plant
 
 BENCH_EXCITATIONS = (5.0, 10.0, 20.0, 40.0, 60.0, 80.0, 100.0)
 
@@ -178,8 +178,8 @@ def run_bench(log=print, repeat: int = 5, cold: bool = True, studies: bool = Tru
     # (b) floor: MuJoCo alone, same model work (joint held), and the muscle kernel alone
     trials = plant.make_trials(ntrials, isometric=True)
     daddr = np.ascontiguousarray(trials.addrs[:, K.A_DATA])
-    _mj_steps(mj_step_address(), plant.model._address, daddr, 2)
-    t_mj_loop = _best(lambda: _mj_steps(mj_step_address(), plant.model._address, daddr, nsteps), repeat)
+    _mj_steps(plant.mj_step_address, plant.model._address, daddr, 2)
+    t_mj_loop = _best(lambda: _mj_steps(plant.mj_step_address, plant.model._address, daddr, nsteps), repeat)
     b = mjbatch.Batch(plant.model, ntrials, nthread=K.get_num_threads())
     b.bind("eq_active")[:] = 1
     b.bind("qpos")[:] = np.pi / 2

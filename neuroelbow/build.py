@@ -66,13 +66,18 @@ class Bounded:
         return key in self._d
 
 
+def _plan_bytes(entry) -> int:
+    """The bytes of a learned plan's excitations (an entry is (E, info))."""
+    return entry[0].nbytes
+
+
 class Derived:
     """The derived data a built plant carries (see the module's doc)."""
 
     def __init__(self, plan_bytes: int = PLAN_BYTES):
         self.inverse = Bounded(max_items=8)
         self.full_force = Bounded(max_items=256)  # a few kB each
-        self.plans = Bounded(max_bytes=plan_bytes, size=lambda v: v[0].nbytes)
+        self.plans = Bounded(max_bytes=plan_bytes, size=_plan_bytes)
         self.conditions = Bounded(max_items=256)
 
     def forget_plans(self) -> None:

@@ -24,7 +24,7 @@ import numpy as np
 
 from . import kernels as K
 from .params import ModelParams, ParameterError, compact
-from .plant import Plant, mj_step_address
+from .plant import Plant
 from .pool import firing_rate
 
 __all__ = ["trial_keys", "build_state", "run", "RunResult", "SimulationError", "MovementInputs",
@@ -234,7 +234,7 @@ def run(params: ModelParams, plant: Plant, keys: np.ndarray, nsteps: int, *,
     margin = math.radians(5.0)  # the soft joint limit may be pressed a little; beyond this is a fault
     s_angle, s_velocity, s_torque = (int(a) for a in plant.sensor_offsets())
     plant_in = K.conform(K.PlantIn(
-        mj_step=mj_step_address(), model=plant.model._address, addrs=trials.addrs,
+        mj_step=plant.mj_step_address, model=plant.model._address, addrs=trials.addrs,
         s_angle=s_angle, s_velocity=s_velocity, s_torque=s_torque, r_flex=r_f, r_ext=r_e,
         theta_ref=theta_ref, lmtc_ref=lref, q_lo=lo - margin, q_hi=hi + margin))
     U = keys.shape[2]

@@ -128,7 +128,7 @@ def unit_constants(params: ModelParams, n_muscles: int = 2):
 class PlantIn(NamedTuple):
     """The plant as simulate() sees it (built by engine.run from a plant.Plant)."""
 
-    mj_step: int  # address of MuJoCo's mj_step (plant.mj_step_address())
+    mj_step: int  # address of MuJoCo's mj_step (Plant.mj_step_address)
     model: int  # address of the mjModel
     addrs: np.ndarray  # (T, NADDR) int64: each trial's MjData and its buffers, columns A_*
     s_angle: int  # sensordata offsets of the joint angle (rad),

@@ -74,8 +74,8 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
     "jit.py": "138ca885df748b2887aa4b850986dae8f7ef85c599a0542b6867c888685442df",
-    "kernel_inputs.py": "b14d12b5ebc2b5bb6feebd87a79742ca0c6eacfcad5056b7d6200a28d9322ff7",
-    "muscle_kernels.py": "a60a31589f8cdfada8e30d4c3ecf7a0a7e0cb7b5a0c4387f5161e7bc5a56633f",
+    "kernel_inputs.py": "47101cef921962505abea413c9842e721cf9898bcb9d8ce18be07177f42d248d",
+    "muscle_kernels.py": "32551fc1ea2d5a64f95e4fe8d47315f74be5df816e306065855863a5e3e0c015",
     "control_kernels.py": "5c0600aa8cc640d24e9f330cfc4a7afbca6e120a8d3ab1691f4c5baacd56ece4",
 }
 

@@ -31,7 +31,7 @@ from .kernel_inputs import *  # noqa: F401,F403
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
     "jit.py": "138ca885df748b2887aa4b850986dae8f7ef85c599a0542b6867c888685442df",
-    "kernel_inputs.py": "b14d12b5ebc2b5bb6feebd87a79742ca0c6eacfcad5056b7d6200a28d9322ff7",
+    "kernel_inputs.py": "47101cef921962505abea413c9842e721cf9898bcb9d8ce18be07177f42d248d",
 }
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import hashlib
 import math
 import os
@@ -54,7 +55,7 @@ def find_mj_step_address() -> int:
     that module's handle finds ``mj_step`` among its dependencies (dlsym searches
     them), whatever the library file is called on this platform; the system's
     libmujoco (ctypes.util.find_library) is the fallback.  Looked up at each call;
-    mj_step_address() keeps the first answer."""
+    Plant.mj_step_address keeps the answer for its plant."""
     import mujoco._functions as mjf
 
     cands = [getattr(mjf, "__file__", None), ctypes.util.find_library("mujoco")]
@@ -85,6 +86,18 @@ class Plant:
     xml: str = field(default="", repr=False)  # the MJCF's text, as compiled
     # what the scenarios derive from (parameters, this plant) and keep: neuroelbow.build
     derived: Derived = field(default_factory=Derived, repr=False, compare=False)
+
+    @functools.cached_property
+    def mj_step_address(self) -> int:
+        """The C address of MuJoCo's mj_step the compiled loop calls (find_mj_step_address),
+        looked up once for this plant."""
+        return find_mj_step_address()
+
+    def __getstate__(self):
+        # an address is this process's: a plant sent to another one looks it up there
+        state = self.__dict__.copy()
+        state.pop("mj_step_address", None)
+        return state
 
     @property
     def mjcf_sha256(self) -> str:
@@ -275,11 +288,3 @@ class Trials:
     addrs: np.ndarray
 
 
-MJ_STEP_ADDRESS = None
-
-
-def mj_step_address() -> int:
-    global MJ_STEP_ADDRESS
-    if MJ_STEP_ADDRESS is None:
-        MJ_STEP_ADDRESS = find_mj_step_address()
-    return MJ_STEP_ADDRESS

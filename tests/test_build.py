@@ -1,0 +1,123 @@
+"""The build step (neuroelbow.build): what is derived from (parameters, plant) is kept
+on the plant a Model builds, bounded, and nowhere else: a new model starts empty, the
+same model reuses what it learned, and the package holds no module-level cache of
+derived data (so no test has one to clear)."""
+
+import ast
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import neuroelbow as ne
+from neuroelbow import feedforward
+from neuroelbow.build import Bounded, Derived
+
+ROOT = Path(__file__).resolve().parent.parent
+FLEX = dict(speed_deg_s=20, amplitude_deg=70, trials=1, seed=0)
+
+
+def test_a_model_learns_its_plan_once_and_a_new_model_starts_empty(monkeypatch):
+    learned = []
+    orig = feedforward.learn_plan
+    monkeypatch.setattr(feedforward, "learn_plan", lambda *a: learned.append(1) or orig(*a))
+    m = ne.Model()
+    assert len(m.plant.derived.plans) == 0
+    a = ne.flexion(m, **FLEX)
+    assert len(learned) == 1 and len(m.plant.derived.plans) == 1
+    b = ne.flexion(m, **FLEX)  # the same plan on the same model: kept
+    assert len(learned) == 1
+    # a model with other muscle parameters shares the plant (and its store: the keys
+    # hold the parameters), and learns its own plan
+    other = m.replace(muscle={"tau_act_s": 0.05})
+    assert other.plant is m.plant
+    ne.flexion(other, **FLEX)
+    assert len(learned) == 2 and len(m.plant.derived.plans) == 2
+    fresh = ne.Model()
+    assert len(fresh.plant.derived.plans) == 0
+    c = ne.flexion(fresh, **FLEX)
+    assert len(learned) == 3
+    # learning again gives the same plan: the results are equal to the last bit
+    assert a.per_trial == b.per_trial == c.per_trial
+
+
+def test_the_stores_are_bounded():
+    by_count = Bounded(max_items=2)
+    for k in range(5):
+        by_count.get(k, lambda: k)
+    assert len(by_count) == 2 and 4 in by_count and 3 in by_count  # the oldest out first
+    store = Derived(plan_bytes=3 * 8 * 100)  # three plans of 100 float64
+    for k in range(5):
+        store.plans.get(k, lambda: (np.zeros(100), {}))
+    assert len(store.plans) == 3 and 0 not in store.plans
+    one = Derived(plan_bytes=1)  # a plan larger than the bound is still kept, alone
+    one.plans.get("a", lambda: (np.zeros(100), {}))
+    assert len(one.plans) == 1
+
+
+def test_a_plant_travels_without_its_process_address():
+    import pickle
+
+    m = ne.Model()
+    assert m.plant.mj_step_address > 0
+    p = pickle.loads(pickle.dumps(m.plant))
+    assert "mj_step_address" not in p.__dict__  # looked up again in the process that uses it
+    assert p.mj_step_address == m.plant.mj_step_address  # (the same process here)
+
+
+# functools caches of pure functions of plain values, which hold no derived model data
+PURE_CACHES = {
+    ("kernel_inputs.py", "common_input_filter"),  # (cutoff Hz, dt s) -> the filter's coefficients, read-only
+    ("kernel_inputs.py", "_casts"),  # an input group's class -> its fields' scalar types
+}
+
+
+def _module_caches(path: Path):
+    tree = ast.parse(path.read_text())
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef):
+            for d in node.decorator_list:
+                src = ast.unparse(d)
+                if "lru_cache" in src or src.endswith("cache"):
+                    yield node.name, f"@{src}"
+        targets = node.targets if isinstance(node, ast.Assign) else [node.target] if isinstance(
+            node, ast.AnnAssign) else []
+        value = getattr(node, "value", None)
+        for t in targets:
+            if isinstance(t, ast.Name) and isinstance(value, (ast.Dict, ast.List, ast.Set)) and not (
+                    value.elts if hasattr(value, "elts") else value.keys):
+                yield t.id, "an empty module-level container"
+        if isinstance(node, ast.FunctionDef):
+            for sub in ast.walk(node):
+                if isinstance(sub, ast.Global):
+                    yield node.name, f"global {', '.join(sub.names)}"
+
+
+# module state that is not derived model data: the imports held lazily, the threading
+# layer chosen once per process, the exit status a signal sets
+NOT_DERIVED = {
+    ("cli.py", "main"),  # global _ENDING: the process is ending (a signal's exit status)
+    ("jit.py", "use_threading_layer"),  # numba's threading layer, chosen once per process
+    ("record.py", "_rerun"), ("viewer.py", "_rerun"),  # rerun, imported on first use
+    ("fields.py", "FIELD_KINDS"),  # the registry of field kinds, filled by @register at import
+}
+
+
+def test_no_module_level_cache_of_derived_data():
+    """Module-level memos were what tests had to clear (a CI failure came from that
+    order dependence): derived data lives on the plant.  What remains at module level
+    is listed above with its reason."""
+    found = []
+    for path in sorted([*(ROOT / "neuroelbow").glob("*.py"), *(ROOT / "viz").glob("*.py")]):
+        for name, what in _module_caches(path):
+            if (path.name, name) not in PURE_CACHES and (path.name, name) not in NOT_DERIVED:
+                found.append(f"{path.name}: {name} ({what})")
+    assert not found, "module-level caches (keep derived data on plant.derived):\n" + "\n".join(found)
+
+
+def test_the_check_sees_a_cache():
+    src = "import functools\n_M = {}\n@functools.lru_cache(maxsize=8)\ndef f(x):\n    return x\n" \
+          "def g():\n    global _M\n"
+    p = Path(pytest.importorskip("tempfile").mkdtemp()) / "m.py"
+    p.write_text(src)
+    assert {n for n, _ in _module_caches(p)} == {"_M", "f", "g"}
