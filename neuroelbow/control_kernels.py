@@ -115,57 +115,59 @@ def interp_excitation_many(force, lmtc, table, l0, dl, df):
 
 
 @ijit
-def constant_excitations(i, control, e):
-    """CTRL_CONSTANT: trial i's excitations control.e0[i] at every step."""
+def constant_excitations(i, e0, e):
+    """CTRL_CONSTANT: trial i's excitations e0[i] (ControlIn.e0) at every step."""
     for m in range(e.shape[0]):
-        e[m] = control.e0[i, m]
+        e[m] = e0[i, m]
 
 
 @ijit
-def movement_excitations(k, off, th, om, lm, r_flex, r_ext, control, buf_th, buf_om, e):
+def movement_excitations(k, off, th, om, lm, r_flex, r_ext, plan, fb, inv, buf_th, buf_om, e):
     """CTRL_MOVEMENT at step k of a trial whose plan rows start at off: the
     feed-forward torque plus the optional delayed PD feedback on the angle and speed
     errors, split into flexor and extensor forces above a co-contraction force, each
     mapped to an excitation through the inverse static relation (docs/model.md#movement;
-    built by movement.build_inputs).  buf_th, buf_om: the trial's delay lines (rows of
-    Outputs.buf_angle / buf_speed), written here."""
+    built by movement.build_inputs).  plan, fb, inv: ControlIn's PlanIn, FeedbackIn and
+    InverseIn; buf_th, buf_om: the trial's delay lines (rows of Outputs.buf_angle /
+    buf_speed), written here."""
     ndelay = buf_th.shape[0]
     slot = k % ndelay
     buf_th[slot] = th
     buf_om[slot] = om
-    tau = control.plan_torque[off + k]
-    if control.feedback and k >= ndelay - 1:
+    tau = plan.torque[off + k]
+    if fb.on and k >= ndelay - 1:
         kd_ = off + k - (ndelay - 1)
         old = (k + 1) % ndelay
-        gain = control.plan_gain[off + k] if control.plan_gain.size else 1.0
-        tau += gain * (control.kp * (control.plan_angle[kd_] - buf_th[old])
-                       + control.kd * (control.plan_speed[kd_] - buf_om[old]))
-    f_cc = control.plan_cc[off + k] if control.plan_cc.size else control.f_cc
+        gain = plan.gain[off + k] if plan.gain.size else 1.0
+        tau += gain * (fb.kp * (plan.angle[kd_] - buf_th[old])
+                       + fb.kd * (plan.speed[kd_] - buf_om[old]))
+    f_cc = plan.cc[off + k] if plan.cc.size else plan.f_cc
     ff = f_cc + (tau / r_flex if tau > 0.0 else 0.0)
     fe = f_cc + (-tau / r_ext if tau < 0.0 else 0.0)
-    tp = control.plan_torque[off + k]
-    if control.plan_e.shape[1] and tau == tp:
+    tp = plan.torque[off + k]
+    if plan.e.shape[1] and tau == tp:
         # the dynamic feed-forward alone (feedback off, or adding nothing yet)
-        e[0] = control.plan_e[0, off + k]
-        e[1] = control.plan_e[1, off + k]
+        e[0] = plan.e[0, off + k]
+        e[1] = plan.e[1, off + k]
     else:
-        e[0] = interp_excitation(ff, lm[0], control.inv_table, control.inv_l0, control.inv_dl, control.inv_df)
-        e[1] = interp_excitation(fe, lm[1], control.inv_table, control.inv_l0, control.inv_dl, control.inv_df)
-        if control.plan_e.shape[1]:
+        e[0] = interp_excitation(ff, lm[0], inv.table, inv.l0, inv.dl, inv.df)
+        e[1] = interp_excitation(fe, lm[1], inv.table, inv.l0, inv.dl, inv.df)
+        if plan.e.shape[1]:
             # the dynamic feed-forward plus what feedback changes: the table's
             # excitation at plan + feedback force less that at the plan's force
             fpf = f_cc + (tp / r_flex if tp > 0.0 else 0.0)
             fpe = f_cc + (-tp / r_ext if tp < 0.0 else 0.0)
-            e[0] = min(max(control.plan_e[0, off + k] + (e[0] - interp_excitation(
-                fpf, lm[0], control.inv_table, control.inv_l0, control.inv_dl, control.inv_df)), 0.0), 100.0)
-            e[1] = min(max(control.plan_e[1, off + k] + (e[1] - interp_excitation(
-                fpe, lm[1], control.inv_table, control.inv_l0, control.inv_dl, control.inv_df)), 0.0), 100.0)
+            e[0] = min(max(plan.e[0, off + k] + (e[0] - interp_excitation(
+                fpf, lm[0], inv.table, inv.l0, inv.dl, inv.df)), 0.0), 100.0)
+            e[1] = min(max(plan.e[1, off + k] + (e[1] - interp_excitation(
+                fpe, lm[1], inv.table, inv.l0, inv.dl, inv.df)), 0.0), 100.0)
 
 
 @ijit
-def control_excitations(i, k, off, th, om, lm, r_flex, r_ext, control, buf_th, buf_om, e):
-    """The excitations e of trial i at step k from its controller (control.kind)."""
-    if control.kind == CTRL_CONSTANT:
-        constant_excitations(i, control, e)
-    elif control.kind == CTRL_MOVEMENT:
-        movement_excitations(k, off, th, om, lm, r_flex, r_ext, control, buf_th, buf_om, e)
+def control_excitations(kind, i, k, off, th, om, lm, r_flex, r_ext, e0, plan, fb, inv, buf_th, buf_om, e):
+    """The excitations e of trial i at step k from its controller of kind CTRL_* (the
+    groups of ControlIn, passed one by one: numba's parallel loop takes flat tuples)."""
+    if kind == CTRL_CONSTANT:
+        constant_excitations(i, e0, e)
+    elif kind == CTRL_MOVEMENT:
+        movement_excitations(k, off, th, om, lm, r_flex, r_ext, plan, fb, inv, buf_th, buf_om, e)

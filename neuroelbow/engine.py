@@ -219,7 +219,7 @@ def run(params: ModelParams, plant: Plant, keys: np.ndarray, nsteps: int, *,
         theta0 = movement.theta0_rad
         e_init = np.broadcast_to(movement.e_init, (T, 2))
         control = movement.control
-        if min(control.plan_angle.size, control.plan_speed.size, control.plan_torque.size) < nsteps:
+        if min(control.plan.angle.size, control.plan.speed.size, control.plan.torque.size) < nsteps:
             raise ValueError("the movement plan is shorter than the run")
     control = K.conform(control)
     lmtc0 = np.array([lref - r_f * (theta0 - theta_ref), lref + r_e * (theta0 - theta_ref)])
@@ -241,7 +241,7 @@ def run(params: ModelParams, plant: Plant, keys: np.ndarray, nsteps: int, *,
     if not 0 <= detail_trial < T:
         detail_trial = -1
     ndet = nsteps if detail_trial >= 0 else 0
-    ndelay = control.delay_steps + 1
+    ndelay = control.feedback.delay_steps + 1
     out = K.Outputs(hist=np.zeros((T, K.NCHANNEL, nsteps)), err=np.zeros((T, K.NERR)),
                     det_trial=detail_trial, det_f=np.zeros((ndet, 2, U)), det_q=np.zeros((ndet, 2, U)),
                     det_s=np.zeros((ndet, 2, U), np.uint8),

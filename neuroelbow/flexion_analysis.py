@@ -134,7 +134,7 @@ class _Probe:
         self.twin, self.hits, self.fits, self.error = None, [], [], None
         for s, sign in enumerate(signs):
             pulse = Z.pulse_torque(n, plant.dt, t_on, duration_s=IMPEDANCE_PULSE_S, amplitude_nm=sign * amp)
-            mvp = dataclasses.replace(mv, control=K.conform(mv.control._replace(plan_ext=pulse)))
+            mvp = dataclasses.replace(mv, control=K.conform(mv.control._replace(plan=mv.control.plan._replace(ext=pulse))))
             det = 0 if detail and s == 0 else -1
             try:
                 if self.twin is None:

@@ -56,13 +56,14 @@ def build_inputs(params, plant, plan: FlexionPlan, field: Field, *, ext_torque=N
         b_ext = plant.damping_nms + field.damping_along(theta, w, plan.start_deg)
         plan_e, ff_info = _dynamic_plan(params, plant, theta, w, tau, cc, b_ext)
     control = K.ControlIn(  # K.conform (below) casts the scalars to their declared types
-        kind=K.CTRL_MOVEMENT, plan_angle=theta, plan_speed=w, plan_torque=tau,
-        plan_ext=np.zeros(0) if ext_torque is None else np.asarray(ext_torque, float),
-        kp=ctl.kp_nm_per_rad, kd=ctl.kd_nms_per_rad, f_cc=f_cc, plan_cc=plan_cc, plan_gain=plan_gain,
-        delay_steps=round(ctl.delay_s / plant.dt), feedback=ctl.feedback,
-        inv_table=table, inv_l0=grid[0], inv_dl=grid[1], inv_df=grid[2],
-        field_kind=FIELDS[field.kind], field_level=field.level, field_const=field.constant(plan.start_deg),
-        plan_e=plan_e)
+        kind=K.CTRL_MOVEMENT,
+        plan=K.PlanIn(angle=theta, speed=w, torque=tau,
+                      ext=np.zeros(0) if ext_torque is None else np.asarray(ext_torque, float),
+                      f_cc=f_cc, cc=plan_cc, gain=plan_gain, e=plan_e),
+        feedback=K.FeedbackIn(on=ctl.feedback, kp=ctl.kp_nm_per_rad, kd=ctl.kd_nms_per_rad,
+                              delay_steps=round(ctl.delay_s / plant.dt)),
+        inverse=K.InverseIn(table=table, l0=grid[0], dl=grid[1], df=grid[2]),
+        field=K.FieldIn(kind=FIELDS[field.kind], level=field.level, const=field.constant(plan.start_deg)))
     f0, l0 = _muscle_forces(plant, tau[0], cc[0]), _lmtc(params, plant, theta[0])
     e_init = np.array([K.interp_excitation(f0[m], l0[m], table, *grid) for m in range(2)])
     if plan_e.shape[1]:

@@ -183,49 +183,75 @@ _NO_PLAN_M = np.zeros((2, 0))
 _NO_INDEX = np.zeros(0, dtype=np.int64)
 
 
-class ControlIn(NamedTuple):
-    """The controller (kind CTRL_*, and each kind's constants) and the resistive
-    field.  Every field but kind has a default, so a controller names only its own."""
+class PlanIn(NamedTuple):
+    """CTRL_MOVEMENT's plan (neuroelbow.flexion_inputs), sampled at t = k dt, k = 0..nsteps-1
+    (several conditions: their plans concatenated, see BatchIn)."""
 
-    kind: int  # CTRL_CONSTANT or CTRL_MOVEMENT
-    # CTRL_CONSTANT
-    e0: np.ndarray = _NO_E0  # (T, M) excitations held for the whole run
-    # CTRL_MOVEMENT (neuroelbow.movement): plan sampled at t = k dt, k = 0..nsteps-1
-    plan_angle: np.ndarray = _NO_PLAN  # planned angle (rad)
-    plan_speed: np.ndarray = _NO_PLAN  # planned speed (rad/s)
-    plan_torque: np.ndarray = _NO_PLAN  # feed-forward torque (N m)
-    plan_ext: np.ndarray = _NO_PLAN  # external torque on the joint (N m), e.g. an impedance probe; empty = none
-    kp: float = 0.0  # PD feedback on the angle error (N m/rad)
-    kd: float = 0.0  # and on the speed error (N m s/rad)
+    angle: np.ndarray = _NO_PLAN  # planned angle (rad)
+    speed: np.ndarray = _NO_PLAN  # planned speed (rad/s)
+    torque: np.ndarray = _NO_PLAN  # feed-forward torque (N m)
+    ext: np.ndarray = _NO_PLAN  # external torque on the joint (N m), e.g. an impedance probe; empty = none
     f_cc: float = 0.0  # co-contraction force of each muscle (N)
-    plan_cc: np.ndarray = _NO_PLAN  # per step, replacing f_cc where given (co-contraction rising with load)
-    plan_gain: np.ndarray = _NO_PLAN  # per step, a factor on kp and kd where given (gains scaling with activation)
-    delay_steps: int = 0  # feedback delay (steps); sizes Outputs' delay lines
-    feedback: bool = False  # PD feedback on
-    inv_table: np.ndarray = _NO_TABLE  # (NL, NF) excitation at (l_mtc, force), see interp_excitation
-    inv_l0: float = 0.0  # its grid: lengths inv_l0 + i inv_dl (m),
-    inv_dl: float = 1.0
-    inv_df: float = 1.0  # forces j inv_df (N)
-    # the feed-forward excitation (M, nsteps; several conditions: concatenated like the
-    # other plans) that makes the noise-free muscles deliver
-    # the plan's forces along the planned kinematics (movement.feedforward_excitation);
+    cc: np.ndarray = _NO_PLAN  # per step, replacing f_cc where given (co-contraction rising with load)
+    gain: np.ndarray = _NO_PLAN  # per step, a factor on kp and kd where given (gains scaling with activation)
+    # the feed-forward excitation (M, nsteps) that makes the noise-free muscles deliver
+    # the plan's forces along the planned kinematics (feedforward.feedforward_excitation);
     # empty = the static inverse at the current length.  Feedback adds the difference
     # the inverse table gives between the plan's force and plan + feedback
-    plan_e: np.ndarray = _NO_PLAN_M
-    # the resistive field (any controller), torque in field_torque
-    field_kind: int = FIELD_NONE  # FIELD_*
-    field_level: float = 0.0  # N m (load, coulomb), N m s/rad (viscous), N m/rad (elastic)
-    field_const: float = 1.0  # the kind's constant (SI): coulomb omega0 (rad/s), elastic theta0 (rad)
-    # several conditions in one batch (neuroelbow.study; empty = one condition, the
-    # fields above): condition c's plan rows are plan_*[cond_off[c]:cond_off[c] +
-    # cond_nsteps[c]] (plans concatenated), trial i runs condition trial_cond[i]
-    # for its own cond_nsteps steps, against the field cond_field_* of its condition
+    e: np.ndarray = _NO_PLAN_M
+
+
+class FeedbackIn(NamedTuple):
+    """CTRL_MOVEMENT's delayed PD feedback on the angle and speed errors."""
+
+    on: bool = False  # PD feedback on
+    kp: float = 0.0  # on the angle error (N m/rad)
+    kd: float = 0.0  # on the speed error (N m s/rad)
+    delay_steps: int = 0  # the delay (steps); sizes Outputs' delay lines
+
+
+class InverseIn(NamedTuple):
+    """The inverse static relation: excitation at (l_mtc, force), see interp_excitation."""
+
+    table: np.ndarray = _NO_TABLE  # (NL, NF) excitations
+    l0: float = 0.0  # its grid: lengths l0 + i dl (m),
+    dl: float = 1.0
+    df: float = 1.0  # forces j df (N)
+
+
+class FieldIn(NamedTuple):
+    """The resistive field (any controller): control_kernels.field_torque_of."""
+
+    kind: int = FIELD_NONE  # FIELD_*
+    level: float = 0.0  # N m (load, coulomb), N m s/rad (viscous), N m/rad (elastic)
+    const: float = 1.0  # the kind's constant (SI): coulomb omega0 (rad/s), elastic theta0 (rad)
+
+
+class BatchIn(NamedTuple):
+    """Several conditions in one batch (neuroelbow.study; empty = one condition, the
+    plan and field above): condition c's plan rows are plan.*[cond_off[c]:cond_off[c] +
+    cond_nsteps[c]] (plans concatenated), trial i runs condition trial_cond[i] for its
+    own cond_nsteps steps, against the field field_*[c] of its condition."""
+
     trial_cond: np.ndarray = _NO_INDEX  # (T,) int64
     cond_off: np.ndarray = _NO_INDEX  # (C,) int64 offsets into the plan arrays
     cond_nsteps: np.ndarray = _NO_INDEX  # (C,) int64 steps of each condition's run
-    cond_field_kind: np.ndarray = _NO_INDEX  # (C,) int64 FIELD_*
-    cond_field_level: np.ndarray = _NO_PLAN  # (C,) N m or N m s/rad
-    cond_field_const: np.ndarray = _NO_PLAN  # (C,) the kinds' constants (SI)
+    field_kind: np.ndarray = _NO_INDEX  # (C,) int64 FIELD_*
+    field_level: np.ndarray = _NO_PLAN  # (C,) in each kind's unit
+    field_const: np.ndarray = _NO_PLAN  # (C,) the kinds' constants (SI)
+
+
+class ControlIn(NamedTuple):
+    """The controller (kind CTRL_*) with its inputs grouped by meaning, and the
+    resistive field.  Every group has defaults, so a controller names only its own."""
+
+    kind: int  # CTRL_CONSTANT or CTRL_MOVEMENT
+    e0: np.ndarray = _NO_E0  # CTRL_CONSTANT: (T, M) excitations held for the whole run
+    plan: PlanIn = PlanIn()  # CTRL_MOVEMENT
+    feedback: FeedbackIn = FeedbackIn()
+    inverse: InverseIn = InverseIn()
+    field: FieldIn = FieldIn()
+    batch: BatchIn = BatchIn()
 
 
 class Outputs(NamedTuple):
@@ -262,6 +288,9 @@ def conform(group):
     simulate; this keeps one.  An int field refuses a non-integral value."""
     vals = []
     for name, cast, v in zip(group._fields, _casts(type(group)), group):
+        if isinstance(v, tuple) and hasattr(v, "_fields"):  # a group within the group
+            vals.append(conform(v))
+            continue
         if cast is int:
             if v != int(v):
                 raise ValueError(f"{type(group).__name__}.{name} must be an integer, not {v!r}")
@@ -272,8 +301,8 @@ def conform(group):
             v = np.array(v, order="C")
         vals.append(v)
     group = type(group)(*vals)
-    if isinstance(group, ControlIn) and (group.kind not in CTRL_KINDS or group.field_kind not in FIELD_KINDS
-                                         or any(int(k) not in FIELD_KINDS for k in group.cond_field_kind)):
-        raise ValueError(f"controller kind {group.kind} / field kind {group.field_kind} has no kernel branch "
+    if isinstance(group, ControlIn) and (group.kind not in CTRL_KINDS or group.field.kind not in FIELD_KINDS
+                                         or any(int(k) not in FIELD_KINDS for k in group.batch.field_kind)):
+        raise ValueError(f"controller kind {group.kind} / field kind {group.field.kind} has no kernel branch "
                          f"(CTRL_KINDS {CTRL_KINDS}, FIELD_KINDS {FIELD_KINDS})")
     return group

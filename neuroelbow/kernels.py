@@ -40,10 +40,10 @@ CTRL_MOVEMENT).  How to add a field: docs/design.md#adding-a-resistive-field.  A
 control law's constants are ``ControlIn`` fields *with defaults* (so other
 controllers, and the isometric runs, need not name them).
 
-Several conditions in one batch (:mod:`neuroelbow.study`): ``ControlIn.trial_cond``
-gives each trial its condition, whose plan rows start at ``cond_off`` in the
-concatenated plan arrays and run for ``cond_nsteps`` steps, against the field
-``cond_field_*``; empty (the default) is the one-condition path, unchanged.
+Several conditions in one batch (:mod:`neuroelbow.study`): ``ControlIn.batch``
+(``BatchIn``) gives each trial its condition, whose plan rows start at ``cond_off`` in
+the concatenated plan arrays and run for ``cond_nsteps`` steps, against the field
+``field_*`` of its condition; empty (the default) is the one-condition path, unchanged.
 """
 
 from __future__ import annotations
@@ -74,9 +74,9 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
     "jit.py": "138ca885df748b2887aa4b850986dae8f7ef85c599a0542b6867c888685442df",
-    "kernel_inputs.py": "47101cef921962505abea413c9842e721cf9898bcb9d8ce18be07177f42d248d",
-    "muscle_kernels.py": "32551fc1ea2d5a64f95e4fe8d47315f74be5df816e306065855863a5e3e0c015",
-    "control_kernels.py": "5c0600aa8cc640d24e9f330cfc4a7afbca6e120a8d3ab1691f4c5baacd56ece4",
+    "kernel_inputs.py": "51e500a6db2e758fbd2213a3c9b4a0a23747445f2f96bc1b9ecfba48d25be923",
+    "muscle_kernels.py": "c259203ec596ffd5160e2c56a228bcb24bf00ddbdbb3e550b2270ee22a6323f3",
+    "control_kernels.py": "36e63ac43d1f8a15dc983cf2be8712c62a5f03a122252a57c2d5d1513b092e46",
 }
 
 
@@ -115,7 +115,6 @@ def _f64_ptr(typingctx, addr):
 A_DATA, A_QPOS, A_QVEL, A_CTRL, A_QFRC_APPLIED, A_SENSOR, A_QFRC_CONSTRAINT, NADDR = range(8)
 
 
-@pjit
 def simulate(k0, k1, dt, plant, muscles, state, control, out):
     """The closed loop for every trial, steps k0..k1-1 of dt, in parallel over trials.
 
@@ -130,6 +129,15 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
     out.det_trial).  A trial with an error code set is skipped; the first bad state
     sets out.err[i] and stops the trial.
     """
+    return closed_loop(k0, k1, dt, plant, muscles, state, control.kind, control.e0, control.plan,
+                       control.feedback, control.inverse, control.field, control.batch, out)
+
+
+@pjit
+def closed_loop(k0, k1, dt, plant, muscles, state, kind, e0, plan, fb, inv, fld, batch, out):
+    """simulate's loop, with ControlIn's groups as arguments of their own: numba's
+    parallel loop takes a named tuple of arrays, not a named tuple of such tuples
+    ("scalar type ... given for non scalar argument")."""
     # Every array the loop body writes is bound to a local here, outside the prange:
     # numba (0.68, issues numba#5872, numba#7135) drops writes made through a named
     # tuple's field inside a parallel loop.  Reads through a field are fine, and so
@@ -160,10 +168,10 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
         if err[i, E_CODE] != ERR_NONE:
             continue
         # the trial's condition (several in one batch), else the one plan and field
-        multi = control.trial_cond.size > 0
-        cnd = control.trial_cond[i] if multi else 0
-        off = control.cond_off[cnd] if multi else 0
-        kend = min(k1, control.cond_nsteps[cnd]) if multi else k1
+        multi = batch.trial_cond.size > 0
+        cnd = batch.trial_cond[i] if multi else 0
+        off = batch.cond_off[cnd] if multi else 0
+        kend = min(k1, batch.cond_nsteps[cnd]) if multi else k1
         for k in range(k0, kend):
             t = k * dt
             th = qpos[0]
@@ -171,7 +179,8 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
             lm[0] = plant.lmtc_ref - plant.r_flex * (th - plant.theta_ref)
             lm[1] = plant.lmtc_ref + plant.r_ext * (th - plant.theta_ref)
             # --- the controller (control_kernels: one function per CTRL_* kind) sets e
-            control_excitations(i, k, off, th, om, lm, plant.r_flex, plant.r_ext, control, buf_th[i], buf_om[i], e)
+            control_excitations(kind, i, k, off, th, om, lm, plant.r_flex, plant.r_ext, e0, plan, fb, inv,
+                                buf_th[i], buf_om[i], e)
             vm[0] = -plant.r_flex * om  # dl_mtc/dt over the step, at the step's joint speed
             vm[1] = plant.r_ext * om
             # the common synaptic input (docs/model.md#decision-common-synaptic-input): e becomes what the units receive
@@ -180,13 +189,13 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
             muscles_step_trial(i, t, dt, e, lm, vm, muscles, state, force)
             # --- the resistive field (control_kernels: one function per FIELD_* kind)
             if multi:
-                tres = field_torque_of(control.cond_field_kind[cnd], control.cond_field_level[cnd],
-                                       control.cond_field_const[cnd], th, om)
+                tres = field_torque_of(batch.field_kind[cnd], batch.field_level[cnd],
+                                       batch.field_const[cnd], th, om)
             else:
-                tres = field_torque_of(control.field_kind, control.field_level, control.field_const, th, om)
+                tres = field_torque_of(fld.kind, fld.level, fld.const, th, om)
             ctrl[0] = force[0]
             ctrl[1] = force[1]
-            qfrc[0] = tres + (control.plan_ext[off + k] if control.plan_ext.size else 0.0)
+            qfrc[0] = tres + (plan.ext[off + k] if plan.ext.size else 0.0)
             call_mj_step(plant.mj_step, plant.model, addrs[i, A_DATA])
             hist[i, CH_F_FLEX, k] = force[0]
             hist[i, CH_F_EXT, k] = force[1]
@@ -228,6 +237,9 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
                 err[i, E_STEP] = k
                 err[i, E_VALUE] = qpos[0]
                 break
+
+
+simulate.dispatcher = closed_loop.dispatcher
 
 
 # ========================================================================================

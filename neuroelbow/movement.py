@@ -9,9 +9,9 @@ The controller stands for the nervous system:
 (b) feedback (optional): delayed PD on angle and speed error, added to the torque.
 
 :func:`build_inputs` hands the compiled loop a ``kernels.ControlIn`` of kind
-CTRL_MOVEMENT: the plan (plan_angle, plan_speed, plan_torque), the constants (kp,
-kd, f_cc, delay_steps, feedback), the inverse table and its grid, and the field
-(field_kind from ``FIELDS``, field_level, field_const).  The controller's and the
+CTRL_MOVEMENT, its inputs grouped: the plan (``PlanIn``: angle, speed, torque, the
+co-contraction and the learned excitations), the feedback (``FeedbackIn``), the
+inverse table (``InverseIn``) and the field (``FieldIn``).  The controller's and the
 field's compiled functions are in :mod:`neuroelbow.control_kernels`; each field
 kind's twin is its class in :mod:`neuroelbow.fields` (docs/design.md#adding-a-resistive-field).
 

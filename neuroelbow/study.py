@@ -12,7 +12,7 @@ explicit ``[[conditions]]`` rows), trials per condition and the seed.  Its trial
 are laid out condition by condition (trial j of condition c; conditions of one
 parameter set together) and cut into chunks of ``chunk_trials``; a chunk may hold
 many conditions, which :func:`neuroelbow.kernels.simulate` runs in one batch
-(``ControlIn.trial_cond``).  A chunk's result is its per-trial measures (one row per
+(``ControlIn.batch``).  A chunk's result is its per-trial measures (one row per
 trial) and the time series of the trials asked for as recordings only, so memory
 is bounded by the chunk, not by the study.
 

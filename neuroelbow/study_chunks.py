@@ -176,7 +176,7 @@ def _flex_inputs(study, c: int):
 
 def _flex_chunk(study, trials, params, plant, js, windows=False):
     """One batch of flexion trials of several conditions: their plans concatenated
-    (kernels.ControlIn.trial_cond / cond_off / cond_nsteps / cond_field_*)."""
+    (kernels.ControlIn.batch: trial_cond, cond_off, cond_nsteps, field_*)."""
     from .movement import BAND_KEY, band_column, cv_window_steps, speed_windows, trial_measures
 
     local = sorted({c for c, _ in trials})
@@ -185,30 +185,31 @@ def _flex_chunk(study, trials, params, plant, js, windows=False):
     ctl0 = parts[0][0].control
     for mv, *_ in parts[1:]:  # what the batch shares (the parameter set's controller)
         c = mv.control
-        if (c.kp, c.kd, c.delay_steps, c.feedback, c.inv_l0, c.inv_dl, c.inv_df) != \
-                (ctl0.kp, ctl0.kd, ctl0.delay_steps, ctl0.feedback, ctl0.inv_l0, ctl0.inv_dl, ctl0.inv_df) \
-                or not np.array_equal(c.inv_table, ctl0.inv_table) or mv.theta0_rad != parts[0][0].theta0_rad:
+        if (c.feedback, c.inverse[1:]) != (ctl0.feedback, ctl0.inverse[1:]) \
+                or not np.array_equal(c.inverse.table, ctl0.inverse.table) or mv.theta0_rad != parts[0][0].theta0_rad:
             raise ValueError("conditions of one chunk differ in their controller; they cannot share a batch")
     ns = np.array([n for _, n, _, _ in parts], dtype=np.int64)
     off = np.concatenate([[0], np.cumsum(ns)[:-1]]).astype(np.int64)
     cat = lambda f: np.concatenate([f(mv.control, n) for mv, n, _, _ in parts])
-    any_gain = any(mv.control.plan_gain.size for mv, *_ in parts)
-    dynamic = {mv.control.plan_e.shape[1] > 0 for mv, *_ in parts}
+    any_gain = any(mv.control.plan.gain.size for mv, *_ in parts)
+    dynamic = {mv.control.plan.e.shape[1] > 0 for mv, *_ in parts}
     if len(dynamic) != 1:
         raise ValueError("conditions of one chunk differ in their feed-forward model; they cannot share a batch")
     control = ctl0._replace(
-        # the dynamic feed-forward's excitations, concatenated like the plans (empty: static)
-        plan_e=np.concatenate([mv.control.plan_e for mv, *_ in parts], axis=1),
-        plan_angle=cat(lambda c, n: c.plan_angle), plan_speed=cat(lambda c, n: c.plan_speed),
-        plan_torque=cat(lambda c, n: c.plan_torque), plan_ext=np.zeros(0),
-        # co-contraction per condition: each one's f_cc as a per-step row (the kernel
-        # reads plan_cc[k] where given, f_cc else: the same number)
-        plan_cc=cat(lambda c, n: c.plan_cc if c.plan_cc.size else np.full(n, c.f_cc)),
-        plan_gain=cat(lambda c, n: c.plan_gain if c.plan_gain.size else np.ones(n)) if any_gain else np.zeros(0),
-        trial_cond=np.array([idx[c] for c, _ in trials], dtype=np.int64), cond_off=off, cond_nsteps=ns,
-        cond_field_kind=np.array([mv.control.field_kind for mv, *_ in parts], dtype=np.int64),
-        cond_field_level=np.array([mv.control.field_level for mv, *_ in parts], float),
-        cond_field_const=np.array([mv.control.field_const for mv, *_ in parts], float))
+        plan=ctl0.plan._replace(
+            # the dynamic feed-forward's excitations, concatenated like the plans (empty: static)
+            e=np.concatenate([mv.control.plan.e for mv, *_ in parts], axis=1),
+            angle=cat(lambda c, n: c.plan.angle), speed=cat(lambda c, n: c.plan.speed),
+            torque=cat(lambda c, n: c.plan.torque), ext=np.zeros(0),
+            # co-contraction per condition: each one's f_cc as a per-step row (the kernel
+            # reads plan.cc[k] where given, f_cc else: the same number)
+            cc=cat(lambda c, n: c.plan.cc if c.plan.cc.size else np.full(n, c.plan.f_cc)),
+            gain=cat(lambda c, n: c.plan.gain if c.plan.gain.size else np.ones(n)) if any_gain else np.zeros(0)),
+        batch=K.BatchIn(
+            trial_cond=np.array([idx[c] for c, _ in trials], dtype=np.int64), cond_off=off, cond_nsteps=ns,
+            field_kind=np.array([mv.control.field.kind for mv, *_ in parts], dtype=np.int64),
+            field_level=np.array([mv.control.field.level for mv, *_ in parts], float),
+            field_const=np.array([mv.control.field.const for mv, *_ in parts], float)))
     e_init = np.stack([parts[idx[c]][0].e_init for c, _ in trials])
     mv = engine.MovementInputs(control=K.conform(control), theta0_rad=parts[0][0].theta0_rad, e_init=e_init)
     keys = engine.trial_keys(study["seed"], engine.STREAM_FLEX, js, 2, params.pool.n_units)

@@ -177,22 +177,22 @@ def test_mechanisms_are_off_by_default_and_do_what_they_say(model):
 
     plan, field = FlexionPlan(speed_deg_s=5, amplitude_deg=40), Field("load", 4.0)
     off, _, _ = build_inputs(model.params, model.plant, plan, field)
-    assert off.control.plan_cc.size == 0 and off.control.plan_gain.size == 0
+    assert off.control.plan.cc.size == 0 and off.control.plan.gain.size == 0
     a = model.replace(controller={"cocontraction_load_gain": 0.083})
     mv, _, _ = build_inputs(a.params, a.plant, plan, field)
-    k = len(mv.control.plan_angle) // 2  # mid constant phase: the plan's torque is the load (+ 0.1 N m s/rad damping)
-    load = mv.control.plan_torque[k] / 0.04
-    assert mv.control.plan_cc[k] == pytest.approx(off.control.f_cc + 0.083 * load, rel=1e-12)
+    k = len(mv.control.plan.angle) // 2  # mid constant phase: the plan's torque is the load (+ 0.1 N m s/rad damping)
+    load = mv.control.plan.torque[k] / 0.04
+    assert mv.control.plan.cc[k] == pytest.approx(off.control.plan.f_cc + 0.083 * load, rel=1e-12)
     b = model.replace(controller={"feedback_gain_scaling": 1.0})
     mv, _, _ = build_inputs(b.params, b.plant, plan, field)
-    assert mv.control.plan_gain[k] == pytest.approx((off.control.f_cc + load) / off.control.f_cc, rel=1e-12)
+    assert mv.control.plan.gain[k] == pytest.approx((off.control.plan.f_cc + load) / off.control.plan.f_cc, rel=1e-12)
     kw = dict(speed_deg_s=5, amplitude_deg=40, trials=2, field=field, impedance=True)
     paper, with_a, with_b = (ne.flexion(m, **kw).results for m in (model, a, b))
     assert with_a["mean_extensor_force_n"]["mean"] > paper["mean_extensor_force_n"]["mean"] + 5.0
     # the gains rise by (f_cc + load) / f_cc ~ 3.6x; a delayed gain's apparent stiffness in a
     # second-order fit is below kp (the 60 ms delay turns part of it into negative
     # damping: measured +9.3 N m/rad for +15.6 of kp), so ask for a third of the added kp
-    added_kp = (mv.control.plan_gain[k] - 1.0) * model.params.controller.kp_nm_per_rad
+    added_kp = (mv.control.plan.gain[k] - 1.0) * model.params.controller.kp_nm_per_rad
     assert (with_b["impedance"]["stiffness_nm_per_rad"] - paper["impedance"]["stiffness_nm_per_rad"]
             > added_kp / 3), (with_b["impedance"], paper["impedance"], added_kp)
 

@@ -233,8 +233,8 @@ def _push(params, plant, nsteps):
     p = dataclasses.replace(params, controller=dataclasses.replace(params.controller, feedback=False))
     mv, _, _ = build_inputs(p, plant, FlexionPlan(start_deg=100, amplitude_deg=40, speed_deg_s=20), Field())
     # 60 N m of feed-forward flexion torque through the static inverse (no plan_e): nothing holds the arm
-    control = mv.control._replace(plan_angle=np.zeros(nsteps), plan_speed=np.zeros(nsteps),
-                                  plan_torque=np.full(nsteps, 60.0), plan_e=np.zeros((2, 0)))
+    control = mv.control._replace(plan=mv.control.plan._replace(
+        angle=np.zeros(nsteps), speed=np.zeros(nsteps), torque=np.full(nsteps, 60.0), e=np.zeros((2, 0))))
     return dataclasses.replace(mv, control=control)
 
 

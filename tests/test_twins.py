@@ -67,7 +67,7 @@ def _controller_twin(params, plant, mv, keys, nsteps, delay_error=0):
     the inverse table (NumPy bilinear); the NumPy twin of the units; ctrl = muscle
     forces (summed in unit order, as the kernel does), qfrc_applied = the field's
     torque at the current speed; mujoco.mj_step; record.  With the dynamic
-    feed-forward (mv.control.plan_e) the excitation is the plan's plus the table's
+    feed-forward (mv.control.plan.e) the excitation is the plan's plus the table's
     change from the plan's force to plan + feedback.  delay_error shifts the
     feedback delay, to show the comparison can see a one-step slip."""
     T = keys.shape[0]
@@ -80,11 +80,11 @@ def _controller_twin(params, plant, mv, keys, nsteps, delay_error=0):
                                                  np.broadcast_to(lm0, (T, 2)))
     trials = plant.make_trials(T, isometric=False, theta0_rad=th0)
     cin = mv.control
-    kp, kd, f_cc, feedback = cin.kp, cin.kd, cin.f_cc, cin.feedback
-    delay = cin.delay_steps + delay_error
-    kind, level, const = cin.field_kind, cin.field_level, cin.field_const
+    kp, kd, f_cc, feedback = cin.feedback.kp, cin.feedback.kd, cin.plan.f_cc, cin.feedback.on
+    delay = cin.feedback.delay_steps + delay_error
+    kind, level, const = cin.field.kind, cin.field.level, cin.field.const
     field_spec = next(k for k in FIELD_KINDS.values() if k.code == kind)
-    grid = (cin.inv_l0, cin.inv_dl, cin.inv_df)
+    grid = (cin.inverse.l0, cin.inverse.dl, cin.inverse.df)
     out = np.zeros((T, K.NCHANNEL, nsteps))
     for i in range(T):
         twin = R.Twin(params, rte, fmax, kse, keys[i])
@@ -96,21 +96,21 @@ def _controller_twin(params, plant, mv, keys, nsteps, delay_error=0):
             ths.append(th)
             oms.append(om)
             lm = np.array([lref - r_f * (th - th_ref), lref + r_e * (th - th_ref)])
-            tau = cin.plan_torque[k]
+            tau = cin.plan.torque[k]
             if feedback and k >= delay:
-                tau += (kp * (cin.plan_angle[k - delay] - ths[k - delay])
-                        + kd * (cin.plan_speed[k - delay] - oms[k - delay]))
+                tau += (kp * (cin.plan.angle[k - delay] - ths[k - delay])
+                        + kd * (cin.plan.speed[k - delay] - oms[k - delay]))
             ff = f_cc + max(tau, 0.0) / r_f
             fe = f_cc + max(-tau, 0.0) / r_e
-            e = np.array([_bilinear(ff, lm[0], cin.inv_table, grid),
-                          _bilinear(fe, lm[1], cin.inv_table, grid)])
-            tp = cin.plan_torque[k]
-            if cin.plan_e.shape[1] and tau == tp:  # the dynamic feed-forward alone
-                e = cin.plan_e[:, k].copy()
-            elif cin.plan_e.shape[1]:  # the dynamic feed-forward plus what feedback changes
+            e = np.array([_bilinear(ff, lm[0], cin.inverse.table, grid),
+                          _bilinear(fe, lm[1], cin.inverse.table, grid)])
+            tp = cin.plan.torque[k]
+            if cin.plan.e.shape[1] and tau == tp:  # the dynamic feed-forward alone
+                e = cin.plan.e[:, k].copy()
+            elif cin.plan.e.shape[1]:  # the dynamic feed-forward plus what feedback changes
                 fp = (f_cc + max(tp, 0.0) / r_f, f_cc + max(-tp, 0.0) / r_e)
                 for m in range(2):
-                    e[m] = min(max(cin.plan_e[m, k] + (e[m] - _bilinear(fp[m], lm[m], cin.inv_table, grid)), 0.0),
+                    e[m] = min(max(cin.plan.e[m, k] + (e[m] - _bilinear(fp[m], lm[m], cin.inverse.table, grid)), 0.0),
                                100.0)
             vm = np.array([-r_f * om, r_e * om])  # dl_mtc/dt over the step, as the kernel passes it
             fse, _, _ = twin.step(k * plant.dt, plant.dt, e[:, None], lm[:, None], g, l, n, tn, c, vm[:, None])
