@@ -151,9 +151,19 @@ def _write_json(result, path) -> None:
 
 
 # --- commands -------------------------------------------------------------------------------
+
+def print_result(run: dict) -> None:
+    """The result's table on the terminal (a flexion's with its field level's unit)."""
+    from .report import print_result as show
+
+    if run["scenario"] == "isometric":
+        return show(run)
+    from .fields import field_kind
+
+    return show(run, field_kind(run["field"]).level_unit)
+
 def cmd_isometric(args) -> int:
     from . import scenarios as api
-    from .report import print_result
 
     if (args.excitation is None) == (args.target_mvc is None):
         raise UsageError("give exactly one of --excitation or --target-mvc")
@@ -182,7 +192,6 @@ def _isometric_compare(args) -> int:
     TOML file), printed one after the other, drawn in one Fig. 3 (--plot) and
     written as one JSON {"scenario": "isometric_compare", "runs": {name: result}}."""
     from . import scenarios as api
-    from .report import print_result
 
     names = [n.strip() for n in args.compare.split(",")]
     if len(names) < 2 or any(not n for n in names) or len(set(names)) != len(names):
@@ -231,7 +240,6 @@ def _flex_kwargs(args) -> dict:
 
 def cmd_flex(args) -> int:
     from . import scenarios as api
-    from .report import print_result
 
     out = _check_io(args, {"--json": args.json, "--plot": args.plot, "--rrd": args.rrd}, _model_inputs(args))
     rec = _recording(args, out)
@@ -252,7 +260,6 @@ def cmd_flex(args) -> int:
 
 def cmd_sweep(args) -> int:
     from . import scenarios as api
-    from .report import print_result
 
     out = _check_io(args, {"--json": args.json, "--plot": args.plot, "--spectra-plot": args.spectra_plot,
                            "--rrd": args.rrd}, _model_inputs(args))
@@ -316,7 +323,6 @@ def cmd_study(args) -> int:
 
 def cmd_replay(args) -> int:
     from .replayer import replay
-    from .report import print_result
 
     if Path(args.file).is_dir():
         from .params import ParameterError
@@ -404,7 +410,6 @@ def cmd_view(args) -> int:
 
 def cmd_demo(args) -> int:
     from . import scenarios as api
-    from .report import print_result
 
     from .io import check_out_dir
 

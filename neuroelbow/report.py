@@ -48,14 +48,17 @@ def isometric_table(run: dict) -> str:
     return "\n".join(lines)
 
 
-FLEX_HEADER = (f"{'speed':>8} {'resist':>8} {'field':>9} {'CV speed (%)':>15} {'speed':>7} {'pk/s':>6} "
-               f"{'SPARC':>7} {'LDLJ':>7} {'err':>7} {'F_flex':>8} {'%MVC':>6}\n"
-               f"{'(deg/s)':>8} {'(N m)':>8} {'':>9} {'mean +- SD':>15} {'(deg/s)':>7} {'':>6} "
-               f"{'':>7} {'':>7} {'(deg)':>7} {'(N)':>8} {'':>6}")
+def _flex_header(level_unit: str) -> str:
+    """The flexion table's header; level_unit: the unit of the field's level (N m for a
+    load, N m s/rad for a viscous field, ...)."""
+    return (f"{'speed':>8} {'level':>11} {'field':>9} {'CV speed (%)':>15} {'speed':>7} {'pk/s':>6} "
+            f"{'SPARC':>7} {'LDLJ':>7} {'err':>7} {'F_flex':>8} {'%MVC':>6}\n"
+            f"{'(deg/s)':>8} {'(' + level_unit + ')':>11} {'':>9} {'mean +- SD':>15} {'(deg/s)':>7} {'':>6} "
+            f"{'':>7} {'':>7} {'(deg)':>7} {'(N)':>8} {'':>6}")
 
 
 def _flex_row(speed, res_nm, field, r) -> str:
-    return (f"{speed:8.2f} {res_nm:8.2f} {field:>9} {_pm(r['cv_speed_pct'], 7, 2, 5, 2)} "
+    return (f"{speed:8.2f} {res_nm:11.2f} {field:>9} {_pm(r['cv_speed_pct'], 7, 2, 5, 2)} "
             f"{r['mean_speed_deg_s']['mean']:7.2f} {r['speed_peaks_per_s']['mean']:6.2f} "
             f"{r['sparc']['mean']:7.2f} {r['ldlj']['mean']:7.2f} {r['final_angle_error_deg']['mean']:7.2f} "
             f"{r['mean_flexor_force_n']['mean']:8.1f} {r['mean_flexor_mvc_pct']['mean']:6.2f}")
@@ -132,16 +135,17 @@ def _attribution_lines(label: str, r: dict) -> list[str]:
     return out + lines
 
 
-def flex_table(run: dict) -> str:
+def flex_table(run: dict, level_unit: str = "N m") -> str:
+    """The terminal table of a flexion or a sweep result; level_unit: that of its field's level."""
     if run["scenario"] == "flex":
         head = (f"slow flexion: {run['start_deg']:g} -> {run['start_deg'] + run['amplitude_deg']:g} deg at "
                 f"{run['speed_deg_s']:g} deg/s, {run['trials']} trials ({run['duration_s']:.1f} s each), "
                 f"feedback {'on' if run['feedback'] else 'off'}, co-contraction "
                 f"{run['cocontraction_pct_mvc']:g} %MVC; measures over the last {run.get('window_s', 3.0):g} s at "
                 f"constant speed")
-        return "\n".join([head, FLEX_HEADER, _flex_row(run["speed_deg_s"], run["resistance_nm"], run["field"],
+        return "\n".join([head, _flex_header(level_unit), _flex_row(run["speed_deg_s"], run["resistance_nm"], run["field"],
                                                        run["results"])] + _attribution_lines("", run["results"]))
-    rows = [FLEX_HEADER]
+    rows = [_flex_header(level_unit)]
     for c in run["conditions"]:
         rows.append(_flex_row(c["speed_deg_s"], c["resistance_nm"], run["field"], c["results"]))
         rows += _attribution_lines(f"{c['speed_deg_s']:g} deg/s, {c['resistance_nm']:g}:", c["results"])
@@ -150,5 +154,6 @@ def flex_table(run: dict) -> str:
     return "\n".join(rows)
 
 
-def print_result(run: dict) -> None:
-    print(isometric_table(run) if run["scenario"] == "isometric" else flex_table(run))
+def print_result(run: dict, level_unit: str = "N m") -> None:
+    """Print a result's table (level_unit: that of a flexion's field level)."""
+    print(isometric_table(run) if run["scenario"] == "isometric" else flex_table(run, level_unit))
