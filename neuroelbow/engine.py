@@ -15,6 +15,8 @@ condition run alone equals the same condition inside any larger run.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
 import os
 from dataclasses import dataclass, field
@@ -28,7 +30,7 @@ from .plant import Plant, mj_step_address
 from .pool import firing_rate
 
 __all__ = ["trial_keys", "build_state", "run", "RunResult", "SimulationError", "MovementInputs",
-           "ResourceError", "estimate_run_bytes", "check_memory", "available_memory_bytes"]
+           "ResourceError", "estimate_run_bytes", "check_memory", "memory_checked", "available_memory_bytes"]
 
 # streams: isometric levels (and their calibration, same keys), MVC trials, flexion
 STREAM_LEVELS, STREAM_MVC, STREAM_FLEX = 0, 1, 3
@@ -86,10 +88,30 @@ def estimate_run_bytes(trials: int, nsteps: int, n_units: int, *, detail: bool =
     return int(b)
 
 
+# set while a run whose whole budget check_memory has checked runs (every batch in it
+# no larger): check_memory then does not check again (memory_checked)
+_BUDGET_CHECKED = contextvars.ContextVar("neuroelbow_memory_checked", default=False)
+
+
+@contextlib.contextmanager
+def memory_checked():
+    """Within it, check_memory does nothing: the caller has checked the budget of
+    everything run within (scenarios.isometric: once for the whole experiment, not
+    again in run_isometric nor in each batch's run())."""
+    token = _BUDGET_CHECKED.set(True)
+    try:
+        yield
+    finally:
+        _BUDGET_CHECKED.reset(token)
+
+
 def check_memory(trials: int, nsteps: int, n_units: int, *, knob: str, detail: bool = False,
                  plan: bool = False) -> None:
     """Refuse (ResourceError) a run whose arrays would exceed the available memory,
-    before anything is allocated.  knob: what the user should change."""
+    before anything is allocated.  knob: what the user should change.  Within
+    memory_checked() (a budget already checked), nothing."""
+    if _BUDGET_CHECKED.get():
+        return
     need = estimate_run_bytes(trials, nsteps, n_units, detail=detail, plan=plan)
     avail = available_memory_bytes()
     if avail is not None and need > avail:

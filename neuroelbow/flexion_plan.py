@@ -9,8 +9,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .checks import choice, number
 from .fields import FIELD_KINDS
-from .params import ParameterError, bad_value
+from .params import ParameterError
 from .plant import ANGLE_TOL_RAD, Plant
 
 
@@ -41,17 +42,12 @@ class FlexionPlan:
         needs)."""
         lo, hi = (math.degrees(x) for x in plant.range_rad)
         tol = math.degrees(ANGLE_TOL_RAD)
-        for name in ("speed_deg_s", "amplitude_deg", "start_deg", "ramp_s", "hold_before_s", "hold_after_s"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise bad_value(name, v, "is not a finite number")
-        if not self.speed_deg_s > 0:
-            raise bad_value("speed_deg_s", self.speed_deg_s, "must be > 0")
-        if not self.amplitude_deg > 0:
-            raise bad_value("amplitude_deg", self.amplitude_deg, "must be > 0")
-        if not (self.ramp_s > 0 and self.hold_before_s >= 0 and self.hold_after_s >= 0.2):
-            raise ParameterError(f"ramp_s must be > 0, hold_before_s >= 0 and hold_after_s >= 0.2 s "
-                                 f"(the final angle is measured over its last 0.2 s)")
+        number("speed_deg_s", self.speed_deg_s, lo=0.0, lo_open=True)
+        number("amplitude_deg", self.amplitude_deg, lo=0.0, lo_open=True)
+        number("start_deg", self.start_deg)
+        number("ramp_s", self.ramp_s, lo=0.0, lo_open=True)
+        number("hold_before_s", self.hold_before_s, lo=0.0)
+        number("hold_after_s", self.hold_after_s, lo=0.2)  # the final angle is measured over its last 0.2 s
         if not lo - tol <= self.start_deg <= hi + tol:
             raise ParameterError(f"start {self.start_deg!r} deg is outside the joint range {lo:.0f}..{hi:.0f} deg",
                                  name="start_deg", value=self.start_deg,
@@ -156,16 +152,9 @@ class Field:
             what = (f"is now called {RENAMED_FIELDS[self.kind]!r} (-R tanh(omega / omega0)); "
                     f"'load' is a constant -R")
             raise ParameterError(f"field {self.kind!r} {what}", name="field", value=self.kind, what=what)
-        if self.kind not in FIELDS:
-            raise ParameterError(f"field {self.kind!r} is unknown; allowed: {', '.join(FIELDS)}",
-                                 name="field", value=self.kind, what=f"is unknown; allowed: {', '.join(FIELDS)}")
-        if isinstance(self.level, bool) or not isinstance(self.level, (int, float)) or not math.isfinite(self.level):
-            raise bad_value("resistance_nm", self.level, "is not a finite number")
-        if self.level < 0:
-            raise bad_value("resistance_nm", self.level, "must be >= 0")
-        if not (isinstance(self.omega0_deg_s, (int, float)) and math.isfinite(self.omega0_deg_s)
-                and self.omega0_deg_s > 0):
-            raise bad_value("field_omega0_deg_s", self.omega0_deg_s, "must be > 0")
+        choice("field", self.kind, FIELDS)
+        number("resistance_nm", self.level, lo=0.0)
+        number("field_omega0_deg_s", self.omega0_deg_s, lo=0.0, lo_open=True)
 
     @property
     def spec(self):

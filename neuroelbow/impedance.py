@@ -60,9 +60,9 @@ Only numpy and scipy are used here (no rerun, no matplotlib).
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+
+from .checks import integer, number
 
 # scipy.signal (~1 s to import) is imported in the functions that use it, so that
 # importing the package or its command line does not pay for it
@@ -94,13 +94,6 @@ DEFAULT_WINDOW_S = 0.5
 DEFAULT_PRE_S = 0.02
 
 
-def _finite_positive(name: str, v) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v) \
-            or not v > 0:
-        raise ValueError(f"{name}={v!r} must be a finite number > 0")
-    return float(v)
-
-
 def pulse_torque(nsteps: int, dt: float, t_on_s: float, duration_s: float = DEFAULT_DURATION_S,
                  amplitude_nm: float = DEFAULT_AMPLITUDE_NM) -> np.ndarray:
     """A smooth torque pulse, (nsteps,) in N m, sampled at t_k = k dt.
@@ -116,14 +109,11 @@ def pulse_torque(nsteps: int, dt: float, t_on_s: float, duration_s: float = DEFA
     lie within the record; tau[k] is the torque to apply during step k
     (``qfrc_applied``).
     """
-    if isinstance(nsteps, bool) or not isinstance(nsteps, (int, np.integer)) or nsteps < 1:
-        raise ValueError(f"nsteps={nsteps!r} must be an integer >= 1")
-    dt = _finite_positive("dt", dt)
-    duration_s = _finite_positive("duration_s", duration_s)
-    if not (isinstance(t_on_s, (int, float, np.integer, np.floating)) and math.isfinite(t_on_s) and t_on_s >= 0):
-        raise ValueError(f"t_on_s={t_on_s!r} must be a finite number >= 0")
-    if not (isinstance(amplitude_nm, (int, float, np.integer, np.floating)) and math.isfinite(amplitude_nm)):
-        raise ValueError(f"amplitude_nm={amplitude_nm!r} must be a finite number")
+    nsteps = integer("nsteps", nsteps, lo=1)
+    dt = number("dt", dt, lo=0.0, lo_open=True)
+    duration_s = number("duration_s", duration_s, lo=0.0, lo_open=True)
+    t_on_s = number("t_on_s", t_on_s, lo=0.0)
+    amplitude_nm = number("amplitude_nm", amplitude_nm)
     if duration_s < 4 * dt:
         raise ValueError(f"duration_s={duration_s!r} must span at least 4 steps of {dt} s to be smooth")
     if t_on_s + duration_s > nsteps * dt * (1 + 1e-12):
@@ -143,7 +133,7 @@ def analysis_window(t_on_s: float, dt: float, nsteps: int, window_s: float = DEF
                     pre_s: float = DEFAULT_PRE_S) -> tuple[int, int]:
     """(k0, k1): sample indices of the window from pre_s before the pulse's onset to
     window_s after it (clipped to the record), for :func:`fit_impedance`."""
-    dt = _finite_positive("dt", dt)
+    dt = number("dt", dt, lo=0.0, lo_open=True)
     k0 = max(0, int(round((t_on_s - pre_s) / dt)))
     k1 = min(int(nsteps), int(round((t_on_s + window_s) / dt)) + 1)
     if k1 - k0 < 10:
@@ -208,8 +198,8 @@ def fit_impedance(dtheta_rad, tau_pulse_nm, dt_s: float, inertia_kg_m2: float,
     tau = np.asarray(tau_pulse_nm, dtype=float)
     if q.ndim != 1 or tau.shape != q.shape:
         raise ValueError(f"dtheta_rad {q.shape} and tau_pulse_nm {tau.shape} must be 1-D and of one length")
-    dt = _finite_positive("dt_s", dt_s)
-    inertia = _finite_positive("inertia_kg_m2", inertia_kg_m2)
+    dt = number("dt_s", dt_s, lo=0.0, lo_open=True)
+    inertia = number("inertia_kg_m2", inertia_kg_m2, lo=0.0, lo_open=True)
     n = q.shape[0]
     k0, k1 = (0, n) if window is None else (int(window[0]), int(window[1]))
     if not (0 <= k0 < k1 <= n) or k1 - k0 < 10:
@@ -272,7 +262,7 @@ def torque_share(dtheta_rad, dtorque_nm, dt_s: float, window: tuple[int, int]) -
     recorded torques reproduce MuJoCo's integration (its implicit damping)."""
     q = np.asarray(dtheta_rad, dtype=float)
     tau = np.asarray(dtorque_nm, dtype=float)
-    dt = _finite_positive("dt_s", dt_s)
+    dt = number("dt_s", dt_s, lo=0.0, lo_open=True)
     k0, k1 = int(window[0]), int(window[1])
     if q.shape != tau.shape or q.ndim != 1 or not (0 <= k0 < k1 <= q.shape[0]) or k1 - k0 < 10:
         raise ValueError(f"dtheta_rad {q.shape} and dtorque_nm {tau.shape} must be 1-D of one length, "

@@ -21,13 +21,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import engine
+from .checks import choice, integer, number
 from .kernels import static_force
 from .measures import CV_METHODS, defined, mean_sd, segment_stats
 from .params import ModelParams, ParameterError, bad_value
 from .plant import Plant
 
 __all__ = ["IsometricProtocol", "run_isometric", "MVC_EXCITATION", "MORITZ_2005_CV", "CalibrationError",
-           "resting_force_pct"]
+           "resting_force_pct", "check_above_rest"]
 
 
 class CalibrationError(ParameterError):
@@ -50,25 +51,14 @@ class IsometricProtocol:
     segment_s: float = 1.0  # cv_method "segments": the length of each linearly detrended segment (s)
 
     def __post_init__(self):
-        if self.cv_method not in CV_METHODS:
-            raise bad_value("cv_method", self.cv_method, f"must be one of {', '.join(CV_METHODS)}")
-        if isinstance(self.segment_s, bool) or not isinstance(self.segment_s, (int, float)) or \
-                not (math.isfinite(self.segment_s) and self.segment_s > 0):
-            raise bad_value("segment_s", self.segment_s, "must be a number > 0 (s)")
-        if not isinstance(self.trials, int) or isinstance(self.trials, bool) or self.trials < 1:
-            raise bad_value("trials", self.trials, "must be a positive integer")
-        for name in ("duration_s", "discard_s", "antagonist_excitation"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise bad_value(name, v, "is not a finite number")
-        if not self.duration_s > 0:
-            raise bad_value("duration_s", self.duration_s, "must be > 0")
-        if self.discard_s < 0:
-            raise bad_value("discard_s", self.discard_s, "must be >= 0")
+        choice("cv_method", self.cv_method, CV_METHODS)
+        number("segment_s", self.segment_s, lo=0.0, lo_open=True)
+        integer("trials", self.trials, lo=1)
+        number("duration_s", self.duration_s, lo=0.0, lo_open=True)
+        number("discard_s", self.discard_s, lo=0.0)
+        number("antagonist_excitation", self.antagonist_excitation, lo=0.0, hi=100.0)
         if self.discard_s >= self.duration_s:
             raise bad_value("discard_s", self.discard_s, f"s must be less than the duration ({self.duration_s:g} s)")
-        if not 0 <= self.antagonist_excitation <= 100:
-            raise bad_value("antagonist_excitation", self.antagonist_excitation, "must be in [0, 100]")
 
     def validate(self, dt: float) -> None:
         """Checks that need the time step: at least 2 kept samples per trial (an SD
@@ -137,6 +127,27 @@ def _run_batch(params, plant, excitations, stream, protocol, seed, progress=None
     return per_level, res
 
 
+# the calibration's tolerance on each level's mean force (a fraction of the target)
+CALIBRATION_RTOL = 1e-2
+
+
+def check_above_rest(params: ModelParams, targets_pct, mvc_n: float, rtol: float = CALIBRATION_RTOL) -> None:
+    """Refuse (CalibrationError) the first %MVC target below the resting force (E = 0,
+    the floor of the force: no excitation meets it) by more than rtol, against the MVC
+    force mvc_n (N): the one refusal, before a run (scenarios.isometric, against the
+    static MVC) and in calibrate (against the measured one)."""
+    targets = np.asarray(targets_pct, float) / 100.0 * mvc_n
+    floor_n = resting_force_n(params)
+    low = np.flatnonzero(targets * (1.0 + rtol) < floor_n)
+    if low.size:
+        i = int(low[0])
+        what = (f"lies below the resting force {100 * floor_n / mvc_n:.3g} %MVC (the force at E = 0, from the "
+                f"active-state floor muscle.q0); the lowest target that can be met within {100 * rtol:g} % is "
+                f"{100 * floor_n / mvc_n / (1 + rtol):.3g} %MVC")
+        raise CalibrationError(f"target {targets_pct[i]:g} %MVC {what}", name="target_mvc_pct",
+                               value=float(targets_pct[i]), what=what)
+
+
 # how far the simulated MVC may lie from the noise-free static one: with the paper's
 # parameters they differ by 0.3 % (the discharge noise on a saturating q); a
 # contraction dynamics that does not settle near its own static equilibrium is broken
@@ -188,7 +199,7 @@ def resting_force_pct(params: ModelParams, mvc_n: float) -> float:
 STEP_RTOL = 0.05
 
 
-def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=1e-2, max_iter=40,
+def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=CALIBRATION_RTOL, max_iter=40,
               step_rtol=STEP_RTOL):
     """Excitations whose mean flexor force is targets_pct % of mvc_n, to rtol.
 
@@ -212,16 +223,7 @@ def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=
     {"converged", "iterations", "max_error_pct"})."""
     targets = np.asarray(targets_pct, float) / 100.0 * mvc_n
     L = targets.size
-    floor_n = resting_force_n(params)
-    low = np.flatnonzero(targets * (1.0 + rtol) < floor_n)
-    if low.size:
-        i = int(low[0])
-        raise CalibrationError(
-            f"target {targets_pct[i]:g} %MVC lies below the resting force {100 * floor_n / mvc_n:.3g} %MVC "
-            f"(the force at E = 0, from the active-state floor muscle.q0); the lowest target that can be met "
-            f"within {100 * rtol:g} % is {100 * floor_n / mvc_n / (1 + rtol):.3g} %MVC",
-            name="target_mvc_pct", value=float(targets_pct[i]),
-            what=f"lies below the resting force {100 * floor_n / mvc_n:.3g} %MVC (the force at E = 0)")
+    check_above_rest(params, targets_pct, mvc_n, rtol)
     egrid = np.linspace(0.0, 100.0, 4001)
     fstat = static_force(egrid, params.muscle.l_mtc_ref_m, params)
     if (targets > fstat[-1] * 1.2).any():
@@ -330,62 +332,64 @@ def run_isometric(params: ModelParams, plant: Plant, *, excitations=None, target
     nlev = len(excitations if excitations is not None else target_mvc_pct)
     engine.check_memory((nlev + 2) * protocol.trials, protocol.nsteps(plant.dt), params.pool.n_units,
                         detail=detail_trial >= 0, knob="lower trials or duration_s (--trials, --duration)")
-    calibration = None
-    if target_mvc_pct is not None:
-        mvc = measure_mvc(params, plant, protocol, seed)
-        if log:
-            log(f"MVC force {mvc:.1f} N (E = 100, {protocol.trials} trials)")
-        _check_mvc(params, mvc)  # before calibrating against it
-        targets = [float(x) for x in target_mvc_pct]
-        exc, lv, calibration = calibrate(params, plant, targets, mvc, protocol, seed, log=log)
-        res = None
-        if detail_trial >= 0:  # re-run the accepted levels (same seeds) to keep the traces
-            lv, res = _run_batch(params, plant, exc, engine.STREAM_LEVELS, protocol, seed,
+    # the budget above covers every batch (none larger than nlev + 2 levels): checked once
+    with engine.memory_checked():
+        calibration = None
+        if target_mvc_pct is not None:
+            mvc = measure_mvc(params, plant, protocol, seed)
+            if log:
+                log(f"MVC force {mvc:.1f} N (E = 100, {protocol.trials} trials)")
+            _check_mvc(params, mvc)  # before calibrating against it
+            targets = [float(x) for x in target_mvc_pct]
+            exc, lv, calibration = calibrate(params, plant, targets, mvc, protocol, seed, log=log)
+            res = None
+            if detail_trial >= 0:  # re-run the accepted levels (same seeds) to keep the traces
+                lv, res = _run_batch(params, plant, exc, engine.STREAM_LEVELS, protocol, seed,
+                                     detail_trial=detail_trial)
+            # the resting baseline: E = 0 on the levels' own seeds (trial j, same keys)
+            rest = _run_batch(params, plant, np.array([0.0]), engine.STREAM_LEVELS, protocol, seed)[0][0]
+        else:
+            # the MVC trials join the levels' batch (same keys as measure_mvc's, so the same
+            # numbers), which saves a second pass over MuJoCo set-up and thread start-up
+            exc = np.asarray(excitations, float)
+            targets = [None] * exc.size
+            # and so do the resting-baseline trials (E = 0, the levels' keys)
+            lv, res = _run_batch(params, plant, np.append(exc, [0.0, MVC_EXCITATION]),
+                                 [engine.STREAM_LEVELS] * (exc.size + 1) + [engine.STREAM_MVC], protocol, seed,
                                  detail_trial=detail_trial)
-        # the resting baseline: E = 0 on the levels' own seeds (trial j, same keys)
-        rest = _run_batch(params, plant, np.array([0.0]), engine.STREAM_LEVELS, protocol, seed)[0][0]
-    else:
-        # the MVC trials join the levels' batch (same keys as measure_mvc's, so the same
-        # numbers), which saves a second pass over MuJoCo set-up and thread start-up
-        exc = np.asarray(excitations, float)
-        targets = [None] * exc.size
-        # and so do the resting-baseline trials (E = 0, the levels' keys)
-        lv, res = _run_batch(params, plant, np.append(exc, [0.0, MVC_EXCITATION]),
-                             [engine.STREAM_LEVELS] * (exc.size + 1) + [engine.STREAM_MVC], protocol, seed,
-                             detail_trial=detail_trial)
-        mvc = float(lv.pop()["mean"].mean())
-        rest = lv.pop()
-        if log:
-            log(f"MVC force {mvc:.1f} N (E = 100, {protocol.trials} trials, in the same batch)")
-        _check_mvc(params, mvc)
-    base = rest["mean"]  # per trial (N)
-    levels = []
-    for e, tgt, m in zip(exc, targets, lv):
-        m["cv_zeroed_pct"] = cv_zeroed(m, base, protocol.cv_method)
-        levels.append({
-            "excitation": float(e),
-            "target_mvc_pct": tgt,
-            "mean_force_n": mean_sd(m["mean"]),
-            "sd_force_n": mean_sd(m["sd"]),
-            "cv_force_pct": mean_sd(defined(m["cv_pct"])),  # null where the force is 0
-            "cv_force_zeroed_pct": mean_sd(defined(m["cv_zeroed_pct"])),
-            "mean_force_mvc_pct": float(100.0 * m["mean"].mean() / mvc),
-            "joint_torque_nm": mean_sd(m["torque"]),
-            "holding_torque_nm": mean_sd(m["hold"]),
-            "max_joint_excursion_rad": float(m["angle_ptp"].max()),
-        })
-    out = {
-        "scenario": "isometric",
-        "seed": int(seed),
-        "trials": protocol.trials,
-        "duration_s": protocol.duration_s,
-        "discard_s": protocol.discard_s,
-        "mvc_force_n": mvc,
-        "resting_force_n": mean_sd(base),
-        "cv_method": protocol.cv_method,
-        "segment_s": protocol.segment_s if protocol.cv_method == "segments" else None,
-        "antagonist_excitation": protocol.antagonist_excitation,
-        "calibration": calibration,
-        "levels": levels,
-    }
-    return out, res, lv
+            mvc = float(lv.pop()["mean"].mean())
+            rest = lv.pop()
+            if log:
+                log(f"MVC force {mvc:.1f} N (E = 100, {protocol.trials} trials, in the same batch)")
+            _check_mvc(params, mvc)
+        base = rest["mean"]  # per trial (N)
+        levels = []
+        for e, tgt, m in zip(exc, targets, lv):
+            m["cv_zeroed_pct"] = cv_zeroed(m, base, protocol.cv_method)
+            levels.append({
+                "excitation": float(e),
+                "target_mvc_pct": tgt,
+                "mean_force_n": mean_sd(m["mean"]),
+                "sd_force_n": mean_sd(m["sd"]),
+                "cv_force_pct": mean_sd(defined(m["cv_pct"])),  # null where the force is 0
+                "cv_force_zeroed_pct": mean_sd(defined(m["cv_zeroed_pct"])),
+                "mean_force_mvc_pct": float(100.0 * m["mean"].mean() / mvc),
+                "joint_torque_nm": mean_sd(m["torque"]),
+                "holding_torque_nm": mean_sd(m["hold"]),
+                "max_joint_excursion_rad": float(m["angle_ptp"].max()),
+            })
+        out = {
+            "scenario": "isometric",
+            "seed": int(seed),
+            "trials": protocol.trials,
+            "duration_s": protocol.duration_s,
+            "discard_s": protocol.discard_s,
+            "mvc_force_n": mvc,
+            "resting_force_n": mean_sd(base),
+            "cv_method": protocol.cv_method,
+            "segment_s": protocol.segment_s if protocol.cv_method == "segments" else None,
+            "antagonist_excitation": protocol.antagonist_excitation,
+            "calibration": calibration,
+            "levels": levels,
+        }
+        return out, res, lv

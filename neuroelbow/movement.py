@@ -34,6 +34,7 @@ import numpy as np
 
 from . import engine
 from . import measures as M
+from .checks import integer
 from .feedforward import (FF_LEARN_DT_S, cocontraction_schedule, feedforward_excitation,  # noqa: F401
                           inverse_table)
 from .flexion_analysis import (ATTRIBUTION, ATTRIBUTION_COMMON_INPUT, DAMPING_PARTS, attribution,  # noqa: F401
@@ -43,7 +44,7 @@ from .flexion_measures import (BAND_COLUMNS, BAND_KEY, DEFAULT_WINDOW_S, MEASURE
                                TRACKING_MIN_FRAC, band_column, condition_measures, cv_window_steps,
                                speed_windows, trial_measures)
 from .flexion_plan import DEFAULT_FIELD, FIELDS, RENAMED_FIELDS, Field, FlexionPlan  # noqa: F401
-from .params import ModelParams, bad_value
+from .params import ModelParams
 from .plant import Plant
 
 __all__ = ["run_flexion", "summarize", "realtime_flexion_inputs",
@@ -73,8 +74,7 @@ def run_flexion(params: ModelParams, plant: Plant, plan: FlexionPlan, field: Fie
     attribute: also run the variance attribution (results["attribution"])."""
     plan.validate(plant, window_s)
     field.validate()
-    if not isinstance(trials, int) or isinstance(trials, bool) or trials < 1:
-        raise bad_value("trials", trials, "must be a positive integer")
+    trials = integer("trials", trials, lo=1)
     engine.check_memory(trials, plan.nsteps(plant.dt), params.pool.n_units, detail=detail_trial >= 0, plan=True,
                         knob="lower trials, or the duration (amplitude / speed: a faster or shorter flexion)")
     mv, nsteps, fmax_static = build_inputs(params, plant, plan, field)

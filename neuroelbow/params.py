@@ -14,10 +14,12 @@ MuJoCo model, one source of truth (see :mod:`neuroelbow.plant`).
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field, fields
 
 import numpy as np
+
+# the error, its message format and the checks: one mechanism, neuroelbow.checks
+from .checks import Choice, Flag, Integer, Number, ParameterError, bad_value, compact
 
 __all__ = [
     "PoolParams",
@@ -32,66 +34,22 @@ __all__ = [
 ]
 
 
-class ParameterError(ValueError):
-    """A value outside its allowed range, or a set-up the model cannot run; the
-    message names it.  ``name`` and ``value`` (when given) let the command line
-    name the flag the user typed instead of the API's argument."""
-
-    def __init__(self, message: str, *, name: str | None = None, value=None, what: str | None = None):
-        super().__init__(message)
-        self.name, self.value, self.what = name, value, what
+def _meta(unit: str, source: str, lo: float, hi: float, lo_open=False, hi_open=False, kind=Number):
+    """A field's descriptor: its unit, source and allowed range (neuroelbow.checks)."""
+    check = Integer(lo, hi, unit, source) if kind is Integer else Number(lo, hi, lo_open, hi_open, unit, source)
+    return dict(unit=unit, source=source, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, check=check)
 
 
-def compact(v, fmt: str | None = None) -> str:
-    """A value as a one-line message shows it: a number in a few characters
-    (``fmt`` if given and short enough, else its repr; a float longer than 12
-    characters, an int longer than 24, in 6 significant digits: never 300 digits),
-    a NumPy scalar as the Python number it
-    holds, anything else as its repr cut to 60 characters."""
-    if hasattr(v, "ndim") and getattr(v, "ndim", None) == 0 and hasattr(v, "item"):
-        v = v.item()  # a NumPy scalar (or 0-d array): the number it holds
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        r = repr(v)
-        return r if len(r) <= 60 else r[:57] + "..."
-    if isinstance(v, float) and not math.isfinite(v):
-        return repr(v)
-    s = format(v, fmt) if fmt else repr(v)
-    if len(s) <= (24 if isinstance(v, int) and not fmt else 12):
-        return s
-    try:
-        return f"{v:.6g}"
-    except OverflowError:  # an int beyond a float's range
-        return f"a {len(str(abs(v)))}-digit integer"
-
-
-def bad_value(name: str, value, what: str) -> ParameterError:
-    """ParameterError "name=value what", e.g. bad_value("trials", 0, "must be a positive integer");
-    the value shown compactly (:func:`compact`)."""
-    return ParameterError(f"{name}={compact(value)} {what}", name=name, value=value, what=what)
-
-
-def _check(name: str, value: float, lo: float, hi: float, *, lo_open=False, hi_open=False):
-    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-        raise ParameterError(f"{name}={compact(value)} is not a finite number")
-    bad_lo = value <= lo if lo_open else value < lo
-    bad_hi = value >= hi if hi_open else value > hi
-    if bad_lo or bad_hi:
-        lb = "(" if lo_open else "["
-        hb = ")" if hi_open else "]"
-        raise ParameterError(f"{name}={compact(value)} is outside the allowed range {lb}{lo:g}, {hi:g}{hb}")
-
-
-def _meta(unit: str, source: str, lo: float, hi: float, lo_open=False, hi_open=False):
-    return dict(unit=unit, source=source, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open)
+def _named(desc):
+    """The metadata of a field whose descriptor is not a range (a Flag, a Choice)."""
+    return dict(unit=desc.unit, source=desc.source, check=desc)
 
 
 class _Validated:
     def __post_init__(self):
         for f in fields(self):
-            m = f.metadata
-            if "lo" in m:
-                _check(f.name, getattr(self, f.name), m["lo"], m["hi"],
-                       lo_open=m["lo_open"], hi_open=m["hi_open"])
+            if "check" in f.metadata:
+                f.metadata["check"].check(f.name, getattr(self, f.name))
         self._extra_checks()
 
     def _extra_checks(self):
@@ -102,7 +60,7 @@ class _Validated:
 class PoolParams(_Validated):
     """Motor-unit pool: recruitment, rate coding and discharge noise (docs/model.md#motor-unit-pool)."""
 
-    n_units: int = field(default=60, metadata=_meta("", "paper eq. 7: n = 60", 1, 1000))
+    n_units: int = field(default=60, metadata=_meta("", "paper eq. 7: n = 60", 1, 1000, kind=Integer))
     recruitment_range: float = field(default=75.0, metadata=_meta("", "paper eq. 7: RR = 75", 1, 1e4, lo_open=True))
     force_range: float = field(default=108.1, metadata=_meta("", "paper eq. 9: RF = 108.1", 1, 1e5, lo_open=True))
     total_fmax_n: float = field(default=2000.0, metadata=_meta("N", "paper: sum of Fmax = 2000 N", 0, 1e5, lo_open=True))
@@ -118,12 +76,12 @@ class PoolParams(_Validated):
         0.0005, 0.02))
 
     # --- drive-dependent discharge variability (off in the paper's model) ---
-    isi_cv_model: str = field(default="constant", metadata=dict(
-        unit="", source="'constant' (the paper: every ISI with CV isi_cv) or 'moritz2005': a unit's ISI CV "
+    isi_cv_model: str = field(default="constant", metadata=_named(Choice(
+        ("constant", "moritz2005"), source="'constant' (the paper: every ISI with CV isi_cv) or 'moritz2005': a unit's ISI CV "
         "falls with its drive above threshold, CV = isi_cv_floor + isi_cv_excess exp(-(E - RTE) / "
         "isi_cv_decay_e) (Moritz, Barry, Pascoe & Enoka 2005, J Neurophysiol 93:2449; the form used by "
         "Nagamori, Laine & Valero-Cuevas 2021, PLoS Comput Biol 17:e1008707); "
-        "docs/model.md#decision-drive-dependent-isi-cv"))
+        "docs/model.md#decision-drive-dependent-isi-cv")))
     isi_cv_floor: float = field(default=0.10, metadata=_meta(
         "", "moritz2005: the CV reached well above threshold, 10 % (Moritz et al. 2005)", 0, 0.5))
     isi_cv_excess: float = field(default=0.20, metadata=_meta(
@@ -148,10 +106,6 @@ class PoolParams(_Validated):
         "", "correlation of the two muscles' common inputs (0 = independent, the default)", 0, 1))
 
     def _extra_checks(self):
-        if self.isi_cv_model not in ("constant", "moritz2005"):
-            raise ParameterError(f"isi_cv_model={self.isi_cv_model!r} must be 'constant' or 'moritz2005'")
-        if not isinstance(self.n_units, int) or isinstance(self.n_units, bool):
-            raise ParameterError(f"n_units={self.n_units!r} must be an integer")
         if self.max_rate_pps < self.min_rate_pps:
             raise ParameterError(
                 f"max_rate_pps={self.max_rate_pps!r} must be >= min_rate_pps={self.min_rate_pps!r}")
@@ -190,18 +144,15 @@ class MuscleParams(_Validated):
         0, 1, lo_open=True, hi_open=True))
     l_mtc_ref_m: float = field(default=0.312, metadata=_meta(
         "m", "paper eq. 3: l_mtc = 0.312 m (isometric; at theta_ref when moving)", 0, 10, lo_open=True))
-    resting_active_state: str = field(default="q0", metadata=dict(
-        unit="", source="DECISION (docs/model.md#resting-active-state): 'q0' (the paper, eq. 2): "
+    resting_active_state: str = field(default="q0", metadata=_named(Choice(
+        ("q0", "zero"), source="DECISION (docs/model.md#resting-active-state): 'q0' (the paper, eq. 2): "
         "every unit holds at least "
         "q0, so a silent unit carries q0 Fmax F_isom and its force-velocity relation brakes the joint "
         "(~1.2 Fmax N per m/s at zero CE speed, over a speed range that scales with q0); 'zero': q0 "
         "leaves eq. 2 (q = (rho gamma)^3 / (1 + (rho gamma)^3)) and a unit whose q is <= 1e-9 (never "
         "recruited, or silent for ~1.2 s) holds no force, its CE following l_mtc with the tendon at "
-        "slack; the joint's passive damping is then plant.passive_*'s"))
+        "slack; the joint's passive damping is then plant.passive_*'s")))
 
-    def _extra_checks(self):
-        if self.resting_active_state not in ("q0", "zero"):
-            raise ParameterError(f"resting_active_state={self.resting_active_state!r} must be 'q0' or 'zero'")
 
 
 @dataclass(frozen=True)
@@ -215,9 +166,9 @@ class PlantParams(_Validated):
         0, 145))
     hold_angle_deg: float = field(default=90.0, metadata=_meta(
         "deg", "isometric hold angle; 90 deg = theta_ref gives the paper's l_mtc = 0.312 m", 0, 145))
-    vertical_plane: bool = field(default=False, metadata=dict(
-        unit="", source="docs/model.md#plane-of-movement: horizontal plane by default (gravity does not load "
-        "the joint); True points gravity along the forearm's hanging direction"))
+    vertical_plane: bool = field(default=False, metadata=_named(Flag(
+        source="docs/model.md#plane-of-movement: horizontal plane by default (gravity does not load "
+        "the joint); True points gravity along the forearm's hanging direction")))
     # --- the relaxed elbow's passive mechanics (docs/model.md#passive-joint; 0 = the paper's model) ---
     passive_stiffness_nm_per_rad: float = field(default=0.0, metadata=_meta(
         "N m/rad", "passive joint stiffness, a MuJoCo joint spring about passive_neutral_deg, added to "
@@ -269,8 +220,8 @@ class ControllerParams(_Validated):
         "every 0.5 s choosing the level whose torque error cancels the internal model's accumulated "
         "torque error, so that the recruitment steps (a unit enters at its minimum rate) do not leave "
         "the slow movements short (docs/model.md#cocontraction-schedule); 0 = a fixed co-contraction", 0, 50))
-    feedback: bool = field(default=True, metadata=dict(
-        unit="", source="DECISION: delayed PD feedback on angle and speed error, on by default"))
+    feedback: bool = field(default=True, metadata=_named(Flag(
+        source="DECISION: delayed PD feedback on angle and speed error, on by default")))
     kp_nm_per_rad: float = field(default=6.0, metadata=_meta(
         "N m/rad", "DECISION: ~ elbow reflex stiffness at low activation; tracks 10 deg/s within 1 %", 0, 1000))
     kd_nms_per_rad: float = field(default=0.5, metadata=_meta(
@@ -286,17 +237,11 @@ class ControllerParams(_Validated):
         "", "mechanism (b), off in the paper's model: the feedback gains scale as (agonist force / "
         "co-contraction force)^this; 1 = in proportion to the background force, the stretch reflex's "
         "automatic gain compensation (Matthews 1986, J Physiol 374:73-90)", 0, 1))
-    feedforward: str = field(default="dynamic", metadata=dict(
-        unit="", source="DECISION: 'dynamic' = the excitation that makes the noise-free muscles (force-"
+    feedforward: str = field(default="dynamic", metadata=_named(Choice(
+        FEEDFORWARD_MODELS, source="DECISION: 'dynamic' = the excitation that makes the noise-free muscles (force-"
         "velocity, tendon, activation dynamics) deliver the plan's forces along the planned kinematics, "
         "found by iterative learning on the internal model; 'static' = the inverse static relation "
-        "E(l_mtc, F) at the current length (an earlier version's, which leaves the arm to feedback)"))
-
-    def _extra_checks(self):
-        if self.feedforward not in FEEDFORWARD_MODELS:
-            raise ParameterError(f"feedforward={self.feedforward!r} is unknown; allowed: "
-                                 f"{', '.join(FEEDFORWARD_MODELS)}", name="feedforward", value=self.feedforward,
-                                 what=f"is unknown; allowed: {', '.join(FEEDFORWARD_MODELS)}")
+        "E(l_mtc, F) at the current length (an earlier version's, which leaves the arm to feedback)")))
 
 
 @dataclass(frozen=True)
@@ -333,12 +278,9 @@ class ModelParams:
                         f"unknown parameter {g}.{k}; run `neuroelbow params` for the names")
                 if isinstance(v, np.generic) or (isinstance(v, np.ndarray) and v.ndim == 0):
                     v = v.item()  # what NumPy users pass: np.int64, np.float64, np.bool_
-                want = type(getattr(cur, k))
-                if want is bool and not isinstance(v, bool):
-                    raise ParameterError(f"{g}.{k}={compact(v)} must be true or false")
-                if want is int and not (isinstance(v, int) and not isinstance(v, bool)):
-                    raise ParameterError(f"{g}.{k}={compact(v)} must be an integer")
-                if want is float and isinstance(v, int) and not isinstance(v, bool):
+                # the field's descriptor checks the value (dataclasses.replace below); a
+                # float field keeps a float (an int from TOML: 1 for 1.0)
+                if isinstance(known[k].metadata.get("check"), Number) and type(v) is int:
                     v = float(v)
                 plain[k] = v
             values = plain

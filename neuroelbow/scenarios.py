@@ -28,9 +28,10 @@ import time
 import numpy as np
 
 from . import engine
+from .checks import integer, number
 from .io import Terminated
-from .isometric import IsometricProtocol, resting_force_pct, run_isometric
-from .inputs import (OPTIONAL_INPUTS, _num, _scalar, validate_flex_inputs, validate_isometric_inputs,
+from .isometric import IsometricProtocol, check_above_rest, run_isometric
+from .inputs import (OPTIONAL_INPUTS, validate_flex_inputs, validate_isometric_inputs,
                      validate_sweep_inputs)
 from .model import Model, _meta, _model, load_params, with_controller
 from .movement import (DEFAULT_FIELD, DEFAULT_WINDOW_S, FIELDS, Field, FlexionPlan, build_inputs, check_inputs,
@@ -69,10 +70,7 @@ def isometric(model: Model | None = None, *, excitation=None, target_mvc=None, t
     protocol = IsometricProtocol(trials=inputs["trials"], duration_s=inputs["duration_s"],
                                  discard_s=inputs["discard_s"], cv_method=inputs["cv_method"])
     nlev = len(inputs["excitation"] or inputs["target_mvc_pct"])
-    detail_trial = _scalar(detail_trial)  # np.int64 too
-    if not (isinstance(detail_trial, int) and not isinstance(detail_trial, bool)
-            and -1 <= detail_trial < nlev * inputs["trials"]):
-        raise bad_value("detail_trial", detail_trial, f"must be < {nlev * inputs['trials']} (the run's number of trials), or -1 for none")
+    detail_trial = _detail_trial(detail_trial, nlev * inputs["trials"])
     protocol.validate(model.plant.dt)
     engine.check_memory((nlev + 2) * protocol.trials, protocol.nsteps(model.plant.dt), model.params.pool.n_units,
                         detail=detail_trial >= 0, knob="lower trials or duration_s (--trials, --duration)")
@@ -80,22 +78,26 @@ def isometric(model: Model | None = None, *, excitation=None, target_mvc=None, t
         # refuse targets below the resting force before the MVC trials run; the
         # noise-free static MVC stands in for the measured one here (they differ by
         # ~0.3 %), and calibrate() checks again against the measured MVC
-        floor = resting_force_pct(model.params, model.static_mvc_force_n)
-        for t in inputs["target_mvc_pct"]:
-            if t < floor:
-                raise ParameterError(f"target {t:g} %MVC lies below the resting force {floor:.3g} %MVC",
-                                     name="target_mvc_pct", value=t,
-                                     what=f"lies below the resting force {floor:.3g} %MVC (the force at E = 0, "
-                                          f"from the active-state floor muscle.q0)")
+        check_above_rest(model.params, inputs["target_mvc_pct"], model.static_mvc_force_n)
     if log:
         log(f"isometric: {nlev} level(s) x {protocol.trials} trials x {protocol.duration_s:g} s, seed {inputs['seed']}")
     t0 = time.perf_counter()
-    out, res, per_level = run_isometric(model.params, model.plant, excitations=inputs["excitation"],
-                                        target_mvc_pct=inputs["target_mvc_pct"], protocol=protocol,
-                                        seed=inputs["seed"], log=log, detail_trial=detail_trial)
+    with engine.memory_checked():  # the whole run's budget, checked above: once per run
+        out, res, per_level = run_isometric(model.params, model.plant, excitations=inputs["excitation"],
+                                            target_mvc_pct=inputs["target_mvc_pct"], protocol=protocol,
+                                            seed=inputs["seed"], log=log, detail_trial=detail_trial)
     out["wall_time_s"] = time.perf_counter() - t0
     out.update(inputs=inputs, **_meta(model))
     return IsometricResult(run=out, model=model, raw=res, trial_measures=per_level)
+
+
+def _detail_trial(v, n: int) -> int:
+    """The trial whose units are kept: an index < n (the run's trials), or -1 for none
+    (the range said as what it means, not as "-1..n-1")."""
+    v = integer("detail_trial", v)
+    if not -1 <= v < n:
+        raise bad_value("detail_trial", v, f"must be < {n} (the run's number of trials), or -1 for none")
+    return v
 
 
 def _plan(inputs: dict, speed: float) -> FlexionPlan:
@@ -179,10 +181,7 @@ def flexion(model: Model | None = None, *, speed_deg_s: float = 5.0, amplitude_d
                                    "trials": trials, "seed": seed, "speed_deg_s": speed_deg_s,
                                    "resistance_nm": level, "window_s": window_s, "attribution": attribution,
                                    "impedance": impedance})
-    detail_trial = _scalar(detail_trial)  # np.int64 too
-    if not (isinstance(detail_trial, int) and not isinstance(detail_trial, bool)
-            and -1 <= detail_trial < inputs["trials"]):
-        raise bad_value("detail_trial", detail_trial, f"must be < {inputs['trials']} (the run's number of trials), or -1 for none")
+    detail_trial = _detail_trial(detail_trial, inputs["trials"])
     run_model = with_controller(model, inputs["cocontraction_pct_mvc"], inputs["feedback"])
     plan, fld = _plan(inputs, inputs["speed_deg_s"]), _field(inputs, inputs["resistance_nm"])
     _check_condition(run_model, plan, fld, inputs["trials"], inputs["window_s"])
@@ -304,7 +303,7 @@ def _pair(name, v) -> tuple[float, float]:
         v = v.tolist() if v.ndim == 1 else v
     if isinstance(v, (str, bytes)) or not isinstance(v, (tuple, list)) or len(v) != 2:
         raise bad_value(name, v, "must be (speed, resistance): a pair of numbers")
-    return _num(f"{name} speed", v[0]), _num(f"{name} resistance", v[1])
+    return number(f"{name} speed", v[0]), number(f"{name} resistance", v[1])
 
 
 def _conditions(conditions, cross) -> list[tuple[float, float]]:

@@ -194,7 +194,7 @@ def run_study(study, out=None, *, resume: bool = False, scheduler=None, chunk_tr
     checks every part's rows against the plan and every recording a done chunk owes
     (a missing or damaged recording runs its chunk again), and removes the
     temporary files of writes a SIGKILL cut short."""
-    from .inputs import _int
+    from .checks import integer
 
     if isinstance(study, dict):
         lacks = [k for k in NORMALISED_KEYS if k not in study]
@@ -207,7 +207,7 @@ def run_study(study, out=None, *, resume: bool = False, scheduler=None, chunk_tr
         raise bad_value("study", study, "must be a study file's path or load_study's result (a dict)")
     if scheduler is not None:
         _check_scheduler(scheduler)  # refused (or found not to answer) before anything is written
-    given = None if chunk_trials is None else _int("chunk_trials", chunk_trials, lo=1)
+    given = None if chunk_trials is None else integer("chunk_trials", chunk_trials, lo=1)
     outp = Path(out) if out is not None else None
     fp = _fingerprint(study)
     done = {}

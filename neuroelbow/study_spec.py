@@ -13,7 +13,8 @@ from pathlib import Path
 
 
 from . import registry
-from .inputs import _int, _seed, validate_flex_inputs, validate_isometric_inputs
+from .checks import choice, integer, run_seed
+from .inputs import validate_flex_inputs, validate_isometric_inputs
 from .params import ModelParams, ParameterError, bad_value
 
 
@@ -158,9 +159,7 @@ def validate_study(data: dict, base_dir=".", log=None) -> dict:
         raise bad_value("format", data.get("format"), f"must be {STUDY_FORMAT}")
     data = {k: v for k, v in data.items() if k not in ("format",)}
     scenario = data.get("scenario")
-    if scenario not in SCENARIOS:
-        raise ParameterError(f"scenario {scenario!r} must be one of {', '.join(SCENARIOS)}", name="scenario",
-                             value=scenario, what=f"must be one of {', '.join(SCENARIOS)}")
+    choice("scenario", scenario, SCENARIOS)
     flex = scenario == "flex"
     settings = FLEX_SETTINGS if flex else ISO_SETTINGS
     unknown = sorted(set(data) - TOP_KEYS - set(settings))
@@ -170,8 +169,8 @@ def validate_study(data: dict, base_dir=".", log=None) -> dict:
     for k in ("trials", "seed"):
         if k not in data:
             raise ParameterError(f"{k} is missing", name=k, value=None, what="is missing")
-    trials = _int("trials", data["trials"], lo=1)
-    seed = _seed(data["seed"])
+    trials = integer("trials", data["trials"], lo=1)
+    seed = run_seed(data["seed"])
     sett = {k: data.get(k, v) for k, v in settings.items()}
     # parameters: [params] overrides the defaults; each named set overrides [params]
     # params: a table of overrides on the defaults, or (like a param_sets value) a
@@ -229,7 +228,7 @@ def validate_study(data: dict, base_dir=".", log=None) -> dict:
     order_sets = list(param_sets)
     conds.sort(key=lambda c: order_sets.index(c["param_set"]))  # stable: sets contiguous
     ct = data.get("chunk_trials")
-    chunk_trials = None if ct is None else _int("chunk_trials", ct, lo=1)
+    chunk_trials = None if ct is None else integer("chunk_trials", ct, lo=1)
     _check_size(trials, len(conds))
     if not flex:
         kinds = {("excitation" if c["excitation"] is not None else "target") for c in conds}
@@ -347,8 +346,7 @@ def _records(rec, study) -> list:
         if not isinstance(r, dict):
             raise bad_value("record", r, "must be a table {factor = value, trial = j}")
         j = r.get("trial", 0)
-        if isinstance(j, bool) or not isinstance(j, int) or not 0 <= j < study["trials"]:
-            raise bad_value("record.trial", j, f"must be an integer in 0..{study['trials'] - 1}")
+        j = integer("record.trial", j, lo=0, hi=study["trials"] - 1)
         want = {k: v for k, v in r.items() if k != "trial"}
         hits = [ci for ci, c in enumerate(study["conditions"])
                 if all((ci == v) if k == "condition" else (c.get(k) == v) for k, v in want.items())]

@@ -50,7 +50,7 @@ def test_isometric_json_shape(tmp_path):
 
 @pytest.mark.parametrize("args, needle", [
     (["isometric", "--excitation", "5,,x"], "--excitation"),
-    (["isometric", "--excitation", "-1"], "must be >= 0"),
+    (["isometric", "--excitation", "-1"], "must be in [0, 100]"),
     (["isometric", "--excitation", "nan"], "finite"),
     (["isometric", "--target-mvc", "0"], "--target-mvc"),
     (["isometric", "--target-mvc", "100"], "--target-mvc"),

@@ -43,6 +43,8 @@ LAYERS = [
     {"neuroelbow.registry"},
     {"neuroelbow.params", "neuroelbow.measures", "neuroelbow.io", "neuroelbow.report", "neuroelbow.progress",
      "neuroelbow.version"},
+    # the one validation mechanism (and the error it raises), beneath everything that checks a value
+    {"neuroelbow.checks"},
 ]
 
 

@@ -71,7 +71,7 @@ def test_bad_plans_are_rejected(plant):
         FlexionPlan(start_deg=100, amplitude_deg=60).validate(plant)
     with pytest.raises(ParameterError, match="must be > 0"):
         FlexionPlan(speed_deg_s=0).validate(plant)
-    with pytest.raises(ParameterError, match="unknown"):
+    with pytest.raises(ParameterError, match="field='spring' must be one of"):
         Field("spring", 1.0).validate()
 
 

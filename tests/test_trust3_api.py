@@ -106,7 +106,7 @@ def test_numpy_int_for_detail_trial_is_accepted(model, no_sim):
     with pytest.raises(Reached):
         ne.isometric(model, excitation=[5], trials=2, detail_trial=np.int64(1))
     assert no_sim["isometric"][1]["detail_trial"] == 1
-    refused(lambda: ne.isometric(model, excitation=[5], trials=2, detail_trial=True), "detail_trial=True must be")
+    refused(lambda: ne.isometric(model, excitation=[5], trials=2, detail_trial=True), "detail_trial=True is not an integer")
 
 
 def test_the_largest_seed_is_accepted(model, no_sim):
@@ -213,7 +213,7 @@ def test_messages_show_huge_numbers_compactly(model, no_sim):
         msg = one_line(e)
         assert not LONG_DIGITS.search(msg) and len(msg) < 400, msg
     # a NumPy value is shown as the number it holds
-    msg = refused(lambda: ne.Model({"pool": {"isi_cv": np.float64(0.9)}}), "isi_cv=0.9 is outside")
+    msg = refused(lambda: ne.Model({"pool": {"isi_cv": np.float64(0.9)}}), r"isi_cv=0.9 must be in \[0, 0.5\]")
     assert "np." not in msg
 
 
