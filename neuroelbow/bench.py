@@ -100,14 +100,15 @@ def bench_studies(log=print, rss_trials=STUDY_RSS_TRIALS) -> dict:
     """(h): study throughput here vs local:2 (the same study, 64 trials x 10 s, 4 conditions
     in mixed chunks), and peak RSS of rss_trials-trial studies in fresh processes."""
     from . import study as S
-    from .study_spec import condition_model, condition_nsteps, study_models
+    from .study_spec import condition_model, condition_nsteps, shared_models
 
-    return study_models(_bench_studies)(S, condition_model, condition_nsteps, log, rss_trials)
+    # one study build: the repeated runs reuse the plans the first learned, as one
+    # long-lived process running the same study would
+    with shared_models():
+        return _bench_studies(S, condition_model, condition_nsteps, log, rss_trials)
 
 
 def _bench_studies(S, condition_model, condition_nsteps, log, rss_trials) -> dict:
-    """bench_studies' body, in one study build: the repeated runs reuse the plans
-    learned by the first, as one long-lived process would."""
     import json
 
     out = {}

@@ -58,7 +58,7 @@ from .params import ModelParams, ParameterError, bad_value
 from .study_chunks import ChunkPlan, _iso_reference, default_chunk_trials, plan_chunks, run_chunk
 from .study_resume import _done_chunks, _read_meta, _read_part, _remove_stale_temporaries
 from .study_spec import (FLEX_UNITS, ISO_UNITS, NORMALISED_KEYS, STUDY_FORMAT, condition_nsteps,  # noqa: F401
-                         load_study, study_models, validate_study)
+                         load_study, shared_models, study_models, validate_study)
 from .study_tables import (_add_sums, _conditions_frame, _fresh_dir, _part_name, _read_recording, _read_sums,
                            _read_table_file, _recording_name, _table, _units, _write_parquet, _write_recording,
                            _write_sums)
@@ -67,7 +67,8 @@ from .study_tables import (_add_sums, _conditions_frame, _fresh_dir, _part_name,
 # chunk plan, one chunk's run), study_tables (tables, sums, recordings), study_resume
 # (the --out directory across runs); this module runs a study and replays one
 __all__ = ["load_study", "validate_study", "run_study", "replay_study", "StudyResult", "plan_chunks",
-           "run_chunk", "ChunkPlan", "default_chunk_trials", "STUDY_FORMAT", "FLEX_UNITS", "ISO_UNITS"]
+           "run_chunk", "ChunkPlan", "default_chunk_trials", "STUDY_FORMAT", "FLEX_UNITS", "ISO_UNITS",
+           "shared_models"]
 
 
 @dataclass

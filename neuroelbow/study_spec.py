@@ -4,6 +4,7 @@ models its parameter sets build (memoised per process)."""
 
 from __future__ import annotations
 
+import contextlib
 import contextvars
 import functools
 import hashlib
@@ -126,6 +127,20 @@ def study_models(fn):
             _ACTIVE.reset(token)
 
     return wrapped
+
+
+@contextlib.contextmanager
+def shared_models():
+    """A scope whose study calls (run_study, validate_study, replay_study) share one
+    StudyModels, and with it the plans they learn: what one long-lived process
+    running the same study several times (a run, its --resume, its replay) may
+    reuse.  Outside it each call builds its own.  Yields the StudyModels."""
+    models = StudyModels()
+    token = _ACTIVE.set(models)
+    try:
+        yield models
+    finally:
+        _ACTIVE.reset(token)
 
 
 def active_models() -> StudyModels:

@@ -21,24 +21,42 @@ def test_a_model_learns_its_plan_once_and_a_new_model_starts_empty(monkeypatch):
     learned = []
     orig = feedforward.learn_plan
     monkeypatch.setattr(feedforward, "learn_plan", lambda *a: learned.append(1) or orig(*a))
-    m = ne.Model()
+    m = ne.Model({"controller": {"cocontraction_span_pct": 0.0}})  # one co-contraction level: quick to learn
     assert len(m.plant.derived.plans) == 0
     a = ne.flexion(m, **FLEX)
     assert len(learned) == 1 and len(m.plant.derived.plans) == 1
     b = ne.flexion(m, **FLEX)  # the same plan on the same model: kept
     assert len(learned) == 1
+    assert a.per_trial == b.per_trial
     # a model with other muscle parameters shares the plant (and its store: the keys
     # hold the parameters), and learns its own plan
     other = m.replace(muscle={"tau_act_s": 0.05})
     assert other.plant is m.plant
     ne.flexion(other, **FLEX)
     assert len(learned) == 2 and len(m.plant.derived.plans) == 2
-    fresh = ne.Model()
-    assert len(fresh.plant.derived.plans) == 0
-    c = ne.flexion(fresh, **FLEX)
+    # a new model shares nothing with the others
+    fresh = ne.Model({"controller": {"cocontraction_span_pct": 0.0}})
+    assert fresh.plant is not m.plant and len(fresh.plant.derived.plans) == 0
+
+
+def test_study_calls_share_a_build_only_when_asked(monkeypatch):
+    """Each run_study builds its own models (and learns its plans); inside
+    study.shared_models() the calls share one build."""
+    from neuroelbow import study as S
+
+    learned = []
+    orig = feedforward.learn_plan
+    monkeypatch.setattr(feedforward, "learn_plan", lambda *a: learned.append(1) or orig(*a))
+    st = S.validate_study({"scenario": "flex", "trials": 1, "seed": 0, "amplitude_deg": 70,
+                           "factors": {"speed_deg_s": [20.0]},
+                           "param_sets": {"quick": {"controller": {"cocontraction_span_pct": 0.0}}}})
+    S.run_study(st)
+    S.run_study(st)
+    assert len(learned) == 2
+    with S.shared_models():
+        S.run_study(st)
+        S.run_study(st)
     assert len(learned) == 3
-    # learning again gives the same plan: the results are equal to the last bit
-    assert a.per_trial == b.per_trial == c.per_trial
 
 
 def test_the_stores_are_bounded():

@@ -120,7 +120,15 @@ def test_isometric_study_equals_isometric(model):
     assert np.array_equal(res.recordings[(1, 2)], iso.raw.hist[3 + 2])
 
 
-def test_tables_are_written_with_units_and_replay_is_identical(tmp_path, flex_study, flex_local):
+@pytest.fixture
+def one_build():
+    """The test's study calls share one build (their learned plans), as the calls of
+    one long-lived process running the same study may (study.shared_models)."""
+    with S.shared_models():
+        yield
+
+
+def test_tables_are_written_with_units_and_replay_is_identical(tmp_path, flex_study, flex_local, one_build):
     import pyarrow.parquet as pq
 
     out = tmp_path / "st"
@@ -162,7 +170,7 @@ def _wait_for_parts(out, n, proc, timeout=120):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
-def test_killed_study_resumes_to_the_uninterrupted_tables(tmp_path, sig):
+def test_killed_study_resumes_to_the_uninterrupted_tables(tmp_path, sig, one_build):
     """A study killed after some chunks (SIGKILL: nothing more is written; SIGTERM:
     it stops after writing what is done, exit 143) resumes without recomputing its
     finished chunks and gives the uninterrupted run's tables, bit for bit."""

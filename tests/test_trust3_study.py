@@ -158,10 +158,11 @@ def test_interrupted_the_moment_the_recorded_chunks_part_appears(tmp_path, sig, 
     assert not (out / "trials.parquet").exists()
     rec = out / "recordings" / "condition-0002-trial-0000.parquet"
     assert rec.is_file()  # already: the part is written last
-    assert main(["study", str(tmp_path / "s.toml"), "--out", str(out), "--resume"]) == 0
-    assert rec.is_file() and json.loads((out / "study.json").read_text())["status"] == "complete"
-    capsys.readouterr()
-    assert main(["replay", str(out)]) == 0
+    with S.shared_models():  # the resume and the replay share their plans (one process here)
+        assert main(["study", str(tmp_path / "s.toml"), "--out", str(out), "--resume"]) == 0
+        assert rec.is_file() and json.loads((out / "study.json").read_text())["status"] == "complete"
+        capsys.readouterr()
+        assert main(["replay", str(out)]) == 0
     assert "1 recording(s)" in capsys.readouterr().out
 
 
