@@ -20,7 +20,6 @@ import pytest
 
 import neuroelbow as ne
 from neuroelbow import study as S
-from neuroelbow import study_chunks
 
 # short flexions: 20-25 deg/s over 40 deg leave 1.5-1.2 s at constant speed, 1 s CV window
 FLEX = {"scenario": "flex", "trials": 2, "seed": 3, "window_s": 1.0, "amplitude_deg": 40.0,

@@ -296,7 +296,6 @@ def test_validation_checks_each_plan_once(monkeypatch):
     """60 resistances of one speed share one plan: the full-excitation forces along
     it (the costly part of the feasibility check) are computed once, not 60 times."""
     from neuroelbow import kernels as K
-    from neuroelbow import flexion_inputs
 
     calls = []
     orig = K.static_force
