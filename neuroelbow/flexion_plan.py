@@ -168,8 +168,8 @@ class Field:
 
     def _angle_free(self, what):
         if self.spec.needs_angle:
-            raise ParameterError(f"a {self.kind} field's {what} depends on the joint angle: use "
-                                 f"Field.torque_along / damping_along with the plan's start angle")
+            raise ParameterError(f"the {what} of a field of kind {self.kind!r} depends on the joint angle: "
+                                 f"use Field.torque_along / damping_along with the plan's start angle")
 
     def torque(self, omega: np.ndarray) -> np.ndarray:
         """The torque (N m) at joint speeds omega (rad/s) of a field that depends on
