@@ -134,7 +134,7 @@ def ldlj(speed: np.ndarray, fs_hz: float) -> float:
 
 
 # ======================================================================================
-# Spectra of speed and acceleration over the CV window (issue 20)
+# Spectra of speed and acceleration over the CV window
 # ======================================================================================
 # DECISION: the spectrum of a trial's window is Welch's estimate with ONE segment
 # spanning the whole window, untapered (a periodogram: scipy.signal.welch with window
@@ -204,7 +204,7 @@ def reversal_fraction(speed: np.ndarray) -> float:
 
 
 # ======================================================================================
-# The speed's variance around the ensemble mean (issue 20)
+# The speed's variance around the ensemble mean
 # ======================================================================================
 def ensemble_decomposition(win: np.ndarray) -> dict:
     """Split the speed variance of a condition's trials win (N, n) (time-aligned: sample

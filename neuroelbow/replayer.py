@@ -41,7 +41,7 @@ class ReplayResult:
 _VOLATILE = {"wall_time_s", "version"}
 # results that a file written before they existed lacks, not a difference
 _NEWER = {"cv_force_zeroed_pct", "resting_force_n", "cv_method", "segment_s",
-          # issue 20's measures (movement.MEASURE_KEYS and condition_measures)
+          # the question's measures (movement.MEASURE_KEYS and condition_measures)
           "sd_speed_deg_s", "reversal_fraction", "speed_peaks_per_s_sd", "accel_peak_hz",
           "speed_power_above_20_hz_pct", "active_units_flexor", "active_units_extensor",
           "recruited_units_flexor", "recruited_units_extensor", "speed_band_power_pct", "speed_variance",

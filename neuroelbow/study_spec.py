@@ -120,11 +120,8 @@ def study_models(fn):
     def wrapped(*a, **kw):
         if _ACTIVE.get() is not None:
             return fn(*a, **kw)
-        token = _ACTIVE.set(StudyModels())
-        try:
+        with shared_models():
             return fn(*a, **kw)
-        finally:
-            _ACTIVE.reset(token)
 
     return wrapped
 
