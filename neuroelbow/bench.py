@@ -38,6 +38,7 @@ import timeit
 import numpy as np
 
 from . import engine
+from . import plan_store
 from .bench_processes import BENCH_EXCITATIONS, bench_startup, bench_sweep_learning, host_load
 from . import kernels as K
 from .isometric import IsometricProtocol, run_isometric
@@ -269,7 +270,15 @@ def run_bench(log=print, repeat: int = 5, cold: bool = True, studies: bool = Tru
               rss_trials=STUDY_RSS_TRIALS, only_startup: bool = False, rounds: int = 5,
               sweeps: bool = True) -> dict:
     """Every item, or with only_startup the start-up items (i) and (f) and the floor
-    (b) they are compared with; rounds: fresh processes of each start-up item."""
+    (b) they are compared with; rounds: fresh processes of each start-up item.  The
+    disk store of learned plans (plan_store) is off throughout, in this process and
+    those it starts, so that every learning is measured; (j) times a sweep whose plans
+    are in a store of its own besides."""
+    with plan_store.switched_off():
+        return _run_bench(log, repeat, cold, studies, rss_trials, only_startup, rounds, sweeps)
+
+
+def _run_bench(log, repeat, cold, studies, rss_trials, only_startup, rounds, sweeps):
     params = ModelParams()
     plant = Plant.load(params.plant)
     protocol = IsometricProtocol(trials=20, duration_s=3.0, discard_s=1.0)

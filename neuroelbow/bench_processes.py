@@ -7,12 +7,15 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
 import time
 
 import numpy as np
+
+from . import plan_store
 
 BENCH_EXCITATIONS = (5.0, 10.0, 20.0, 40.0, 60.0, 80.0, 100.0)
 
@@ -205,20 +208,24 @@ sys.exit(code)
 
 def bench_sweep_learning(log=print, pairs: int = 2) -> dict:
     """(j) The sweep BENCH_SWEEP in fresh processes with the dynamic feed-forward and
-    with controller.feedforward = "static", alternately (pairs of runs: a change in the
-    shared host's load falls on both alike): the medians, their ratio (goal <= 1.25)
+    with controller.feedforward = "static", alternately (rounds of runs: a change in the
+    shared host's load falls on all alike): the medians, their ratio (goal <= 1.25)
     and the learning's share of the learned sweep (the time in feedforward.learn_plans,
-    every plan of the sweep learned together; goal <= 20 %)."""
+    every plan of the sweep learned together; goal <= 20 %).  Each round's learned
+    sweep starts from an empty disk store of plans (plan_store) and fills it; a second
+    process of the same sweep then reads its plans there ("stored")."""
 
-    walls = {"dynamic": [], "static": []}
+    walls = {"dynamic": [], "stored": [], "static": []}
     learn = []
     with tempfile.TemporaryDirectory() as d:
         static = os.path.join(d, "static.toml")
         with open(static, "w") as f:
             f.write('[controller]\nfeedforward = "static"\n')
-        env = dict(os.environ, RERUN_ANALYTICS="false")
+        store = os.path.join(d, "store")
+        env = dict(os.environ, RERUN_ANALYTICS="false", **{plan_store.ENV: store})
         for _ in range(pairs):
-            for kind, extra in (("dynamic", []), ("static", ["--params", static])):
+            shutil.rmtree(store, ignore_errors=True)
+            for kind, extra in (("dynamic", []), ("stored", []), ("static", ["--params", static])):
                 t0 = time.perf_counter()
                 p = subprocess.run([sys.executable, "-c", _SWEEP_SCRIPT, *BENCH_SWEEP, *extra], cwd=d, env=env,
                                    capture_output=True, text=True)
@@ -228,10 +235,12 @@ def bench_sweep_learning(log=print, pairs: int = 2) -> dict:
                                        f"{p.stderr.strip()[-400:]}")
                 if kind == "dynamic":
                     learn.append(json.loads(p.stdout.strip().splitlines()[-1])["learn_s"])
-    dyn, sta, lrn = (float(np.median(v)) for v in (walls["dynamic"], walls["static"], learn))
+    dyn, sto, sta, lrn = (float(np.median(v)) for v in (walls["dynamic"], walls["stored"], walls["static"], learn))
     out = {"j_sweep_dynamic_s": dyn, "j_sweep_static_s": sta, "j_sweep_ratio": dyn / sta,
-           "j_sweep_learning_s": lrn, "j_sweep_learning_share": lrn / dyn}
-    log(f"(j) `neuroelbow {' '.join(BENCH_SWEEP)}` in fresh processes (median of {pairs} alternate pairs): "
+           "j_sweep_learning_s": lrn, "j_sweep_learning_share": lrn / dyn,
+           "j_sweep_stored_s": sto, "j_sweep_stored_ratio": sto / sta}
+    log(f"(j) `neuroelbow {' '.join(BENCH_SWEEP)}` in fresh processes (median of {pairs} alternate rounds): "
         f"learned feed-forward {dyn:.1f} s, static {sta:.1f} s: {dyn / sta:.2f}x (goal <= 1.25); its "
-        f"learning {lrn:.1f} s = {100 * lrn / dyn:.0f} % of the sweep (goal <= 20 %)")
+        f"learning {lrn:.1f} s = {100 * lrn / dyn:.0f} % of the sweep (goal <= 20 %); a second process, "
+        f"its plans read from the disk store: {sto:.1f} s, {sto / sta:.2f}x static")
     return out

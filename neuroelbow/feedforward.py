@@ -19,6 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import kernels as K
+from . import plan_store
 from .internal_model import (LEARNERS, BatchRuns, InternalModel, ModelRun, SequentialRuns, joint_damping,
                              muscle_forces, noise_free, runs_for)
 from .params import ModelParams
@@ -288,26 +289,42 @@ def _schedule(params, plant, theta, w, tau, ccs, factors, dt, b_ext, model, runs
                "angle_lag_max_deg": math.degrees(worst)}
 
 
-def _plan_key(params, plant, theta, w, tau, cc, b_ext):
+def plan_key(params, plant, theta, w, tau, cc, b_ext=0.0):
     """The key of a learned plan in plant.derived.plans: everything the internal model
-    reads (not the ISI noise or the feedback)."""
+    reads (not the ISI noise or the feedback) and the learning's constants (as they
+    are when the plan is learned); with the plant's MJCF and the code, the key of its
+    file in the disk store (plan_store.disk_key)."""
     import hashlib
 
     ident = dataclasses.replace(noise_free(params), controller=dataclasses.replace(params.controller, feedback=False))
     h = hashlib.sha256()
     for a in (theta, w, tau, np.broadcast_to(cc, tau.shape), np.broadcast_to(b_ext, tau.shape)):
         h.update(np.ascontiguousarray(a, float).tobytes())
-    return (ident, plant.dt, plant.moment_arms_m, h.hexdigest())
+    learning = (FF_LEAD_S, FF_GAIN, FF_CUTOFF_HZ, FF_ITERATIONS, FF_CC_LEVELS, FF_CC_SEGMENT_S, FF_CC_CROSSFADE_S,
+                FF_CC_SWITCH_DEG, FF_LEARN_DT_S)
+    return (ident, plant.dt, plant.moment_arms_m, learning, h.hexdigest())
 
 
 def dynamic_plan(params, plant, theta, w, tau, cc, b_ext=0.0):
     """learn_plan, kept on the plant (plant.derived.plans): the attribution variants,
     the impedance twins and a sweep's repeated cells reuse the feed-forward of the
     same plan (and learn_plans_on_plants, which learns several together, leaves them
-    there)."""
-    key = _plan_key(params, plant, theta, w, tau, cc, b_ext)
-    E, info = plant.derived.plans.get(key, lambda: learn_plan(params, plant, theta, w, tau, cc, b_ext))
+    there); and kept on disk (plan_store), so a new process reads it instead of
+    learning it again, bit for bit the same."""
+    key = plan_key(params, plant, theta, w, tau, cc, b_ext)
+    E, info = plant.derived.plans.get(key, lambda: _stored_or_learned(
+        plant, key, theta.size, lambda: learn_plan(params, plant, theta, w, tau, cc, b_ext)))
     return E.copy(), dict(info)
+
+
+def _stored_or_learned(plant, key, nsteps, learn):
+    """The plan from the disk store (plan_store), else learn() and store it."""
+    dkey = plan_store.disk_key(key, plant)
+    got = plan_store.load(dkey, nsteps)
+    if got is None:
+        got = learn()
+        plan_store.save(dkey, *got)
+    return got
 
 
 # a batch of plans learned together (learn_plans_on_plants) holds every level's
@@ -349,16 +366,21 @@ def learn_plans(jobs, *, batch: bool = True) -> list:
 
 def learn_plans_on_plants(jobs, *, batch: bool = True) -> None:
     """Learn the plans of jobs (learn_plans' jobs) that their plants do not hold yet
-    (plant.derived.plans, as dynamic_plan keeps them), together (learn_plans), in
-    batches of at most FF_BATCH_STEPS plan steps; a plan given twice is learned once.
+    (plant.derived.plans, as dynamic_plan keeps them) and the disk store does not
+    (plan_store), together (learn_plans), in batches of at most FF_BATCH_STEPS plan
+    steps; a plan given twice is learned once.
     What a sweep, a study's chunk or an attribution calls before building its
     conditions' inputs, so that build_inputs finds every plan learned."""
     todo: dict = {}
     for j in jobs:
         plant = j[1]
-        key = _plan_key(*j[:6], j[6] if len(j) > 6 else 0.0)
+        key = plan_key(*j[:6], j[6] if len(j) > 6 else 0.0)
         if key not in plant.derived.plans and (id(plant), key) not in todo:
-            todo[(id(plant), key)] = (plant, key, j)
+            got = plan_store.load(plan_store.disk_key(key, plant), j[2].size)
+            if got is not None:
+                plant.derived.plans.get(key, lambda g=got: g)
+            else:
+                todo[(id(plant), key)] = (plant, key, j)
     items = list(todo.values())
     while items:
         size, group = 0, []
@@ -366,6 +388,7 @@ def learn_plans_on_plants(jobs, *, batch: bool = True) -> None:
             size += items[0][2][2].size
             group.append(items.pop(0))
         for (plant, key, _), res in zip(group, learn_plans([j for _, _, j in group], batch=batch)):
+            plan_store.save(plan_store.disk_key(key, plant), *res)
             plant.derived.plans.get(key, lambda r=res: r)
 
 

@@ -1,7 +1,24 @@
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 os.environ.setdefault("RERUN_ANALYTICS", "false")
+
+# The learned plans' disk store (neuroelbow.plan_store): one fresh, empty store per
+# test session, never the user's own.  The controller makes it (a run without xdist
+# workers is its own controller); the workers and every subprocess a test starts
+# inherit it, so a plan is learned once per session, as a user's second process finds
+# it learned.  Tests that count learnings switch it off (the no_plan_store fixture).
+SESSION_STORE = None
+if "PYTEST_XDIST_WORKER" not in os.environ or "NEUROELBOW_CACHE_DIR" not in os.environ:
+    SESSION_STORE = tempfile.mkdtemp(prefix="neuroelbow-test-plans-")
+    os.environ["NEUROELBOW_CACHE_DIR"] = SESSION_STORE
+
+
+def pytest_unconfigure(config):
+    if SESSION_STORE is not None:
+        shutil.rmtree(SESSION_STORE, ignore_errors=True)
 
 import numba
 import numpy as np
@@ -11,6 +28,12 @@ from neuroelbow import engine
 from neuroelbow import kernels as K
 from neuroelbow.params import ModelParams
 from neuroelbow.plant import Plant
+
+
+@pytest.fixture
+def no_plan_store(monkeypatch):
+    """The disk store of learned plans off: a test that counts learnings sees every one."""
+    monkeypatch.setenv("NEUROELBOW_CACHE_DIR", "off")
 
 
 @pytest.fixture(scope="session")

@@ -110,7 +110,7 @@ def test_learn_feedforwards_leaves_every_plan_learned_for_build_inputs(setup, se
     assert len(learned) == 2  # build_inputs learned nothing
 
 
-def test_a_sweep_learns_each_plan_once(monkeypatch):
+def test_a_sweep_learns_each_plan_once(no_plan_store, monkeypatch):
     """A sweep run as a study reads each condition's feed-forward back from the study's
     own build; it used to learn every plan a second time on the sweep's model to
     report it."""

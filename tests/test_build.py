@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parent.parent
 FLEX = dict(speed_deg_s=20, amplitude_deg=70, trials=1, seed=0)
 
 
-def test_a_model_learns_its_plan_once_and_a_new_model_starts_empty(monkeypatch):
+def test_a_model_learns_its_plan_once_and_a_new_model_starts_empty(no_plan_store, monkeypatch):
     learned = []
     orig = feedforward.learn_plan
     monkeypatch.setattr(feedforward, "learn_plan", lambda *a: learned.append(1) or orig(*a))
@@ -39,7 +39,7 @@ def test_a_model_learns_its_plan_once_and_a_new_model_starts_empty(monkeypatch):
     assert fresh.plant is not m.plant and len(fresh.plant.derived.plans) == 0
 
 
-def test_study_calls_share_a_build_only_when_asked(monkeypatch):
+def test_study_calls_share_a_build_only_when_asked(no_plan_store, monkeypatch):
     """Each run_study builds its own models (and learns its plans); inside
     study.shared_models() the calls share one build."""
     from neuroelbow import study as S
@@ -87,6 +87,7 @@ def test_a_plant_travels_without_its_process_address():
 PURE_CACHES = {
     ("kernel_inputs.py", "common_input_filter"),  # (cutoff Hz, dt s) -> the filter's coefficients, read-only
     ("kernel_inputs.py", "_casts"),  # an input group's class -> its fields' scalar types
+    ("plan_store.py", "_code_identity"),  # the package's sources and libraries: fixed for a process
 }
 
 

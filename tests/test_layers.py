@@ -42,7 +42,7 @@ LAYERS = [
     {"neuroelbow.control_kernels"},
     {"neuroelbow.pool", "neuroelbow.paramsets", "neuroelbow.jit"},
     # leaves: parameters, plain measures, files, terminal tables, progress, the version
-    {"neuroelbow.registry", "neuroelbow.build", "neuroelbow.dask_worker"},
+    {"neuroelbow.registry", "neuroelbow.build", "neuroelbow.dask_worker", "neuroelbow.plan_store"},
     {"neuroelbow.params", "neuroelbow.measures", "neuroelbow.io", "neuroelbow.report", "neuroelbow.progress",
      "neuroelbow.version"},
     # the one validation mechanism (and the error it raises), beneath everything that checks a value

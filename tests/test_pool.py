@@ -37,29 +37,33 @@ def test_rate_is_mfr_at_recruitment_and_capped(params):
     assert firing_rate(99.8, rte, pool)[-1] == pytest.approx(41.6)
 
 
-def _isi_sequence(params, e, unit, seconds, seed=3):
-    """Exact inter-spike intervals (s) of one unit at constant excitation, from the kernel."""
-    keys = engine.trial_keys(seed, 0, [0], 2, 60)
-    ee = np.array([[e, 0.0]])
-    lm = np.full((1, 2), 0.312)
+def _isi_samples(params, e, unit, trials, seconds, seed=3):
+    """Exact inter-spike intervals (s) of one unit at constant excitation, from the
+    kernel: `trials` independent trials (their own streams) stepped together; each
+    trial's intervals from its second discharge on (the first discharge's time is the
+    drawn start-up phase, not an interval of the process)."""
+    keys = engine.trial_keys(seed, 0, np.arange(trials), 2, 60)
+    ee = np.tile([[e, 0.0]], (trials, 1))
+    lm = np.full((trials, 2), 0.312)
     st, (rte, fmax, kse), mp = engine.build_state(params, keys, ee, lm)
-    force = np.zeros((1, 2))
-    times = []
+    force = np.zeros((trials, 2))
+    times = [[] for _ in range(trials)]
     for k in range(int(seconds * 1000)):
-        before = st.tn[0, 0, unit]
+        before = st.tn[:, 0, unit].copy()
         K.step_muscles(k * 1e-3, 1e-3, ee, lm, rte, fmax, kse, keys, mp, st.g, st.l, st.n, st.tn, st.c,
                        st.out_f, st.out_q, st.out_s, force)
-        if st.out_s[0, 0, unit]:
-            times.append(before)
-    return np.diff(times)
+        for t in np.flatnonzero(st.out_s[:, 0, unit]):
+            times[t].append(before[t])
+    return np.concatenate([np.diff(ts)[1:] for ts in times])
 
 
 @pytest.mark.slow
 def test_isi_cv_is_0p2(params):
     """Empirical ISI CV at constant E.  Unit 10 at E = 20 fires at
-    1.36 (20 - RTE10) + 8 = 33.3 pps; 60 s give ~2000 ISIs.  The sampling SD of a
-    CV estimate is about CV / sqrt(2 N) = 0.003; we allow 4 of those (0.013)."""
-    isi = _isi_sequence(params, 20.0, 9, 60.0)
+    1.36 (20 - RTE10) + 8 = 33.3 pps; 30 trials x 2.5 s give ~2300 ISIs.  The
+    sampling SD of a CV estimate is about CV / sqrt(2 N) = 0.003; we allow 4 of those
+    (0.012)."""
+    isi = _isi_samples(params, 20.0, 9, 30, 2.5)
     rte = recruitment_thresholds(params.pool)[9]
     expected_rate = 1.36 * (20 - rte) + 8
     assert isi.size > 1500

@@ -87,7 +87,7 @@ def test_mixed_condition_batches_equal_each_flexion_alone(flex_study, flex_local
 
 
 @pytest.mark.slow
-def test_a_study_learns_each_plan_once(monkeypatch):
+def test_a_study_learns_each_plan_once(no_plan_store, monkeypatch):
     """The up-front check refuses what the muscles cannot carry without learning the
     feed-forward (movement.check_inputs), and the plans outlive the chunks that mix
     conditions (the plant's store of plans, plant.derived.plans, is bounded by bytes, not by a count of 8): each distinct plan
