@@ -30,6 +30,7 @@ import hashlib
 import json
 import os
 import tempfile
+import time
 import zipfile
 from pathlib import Path
 
@@ -143,6 +144,15 @@ def save(key: str, E: np.ndarray, info: dict) -> None:
 
 
 def _trim(d: Path, max_bytes: int) -> None:
+    """Remove the least recently used plans until at most max_bytes remain, and any
+    temporary file a killed writer left (an hour old)."""
+    now = time.time()
+    for p in d.glob(".*.tmp"):
+        try:
+            if now - p.stat().st_mtime > 3600:
+                p.unlink()
+        except OSError:
+            continue
     files = []
     for p in d.glob("*.npz"):
         try:

@@ -144,4 +144,9 @@ def test_the_store_keeps_the_most_recently_used_within_its_bound(store, monkeypa
     plan_store.save("d", one, {})
     assert sorted(p.stem for p in store.glob("*.npz")) == ["a", "c", "d"]
     assert not list(store.glob(".*.tmp")), "no temporary file left behind"
+    killed = store / ".left-by-a-killed-writer.tmp"  # a writer killed between its write and its rename
+    killed.write_bytes(b"x")
+    os.utime(killed, (now - 7200, now - 7200))
+    plan_store.save("e", one, {})
+    assert not killed.exists()
     assert plan_store.load("d", 1000)[1] == {}
