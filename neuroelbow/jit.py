@@ -80,6 +80,44 @@ def pjit(fn):
     return locked
 
 
+def run_blocks(fn, n: int) -> None:
+    """fn(i0, i1) over contiguous blocks of range(n), one block per thread
+    (get_num_threads(), at most n), in parallel; fn a GIL-free compiled call (nogil).
+    The blocks are numba's static schedule (sizes differing by at most one, the larger
+    first); the calling thread runs the first.  Every block ends before this returns:
+    an exception of a block, or a Ctrl-C while waiting, is raised after the last one
+    ended (a block is one chunk of a run: within about a second)."""
+    k = max(1, min(get_num_threads(), n))
+    if k == 1:
+        fn(0, n)
+        return
+    q, r = divmod(n, k)
+    bounds = [0]
+    for b in range(k):
+        bounds.append(bounds[-1] + q + (b < r))
+    errors = []
+
+    def block(b):
+        try:
+            fn(bounds[b], bounds[b + 1])
+        except BaseException as e:  # raised in the caller once every block ended
+            errors.append(e)
+
+    threads = [threading.Thread(target=block, args=(b,), name=f"neuroelbow-block-{b}", daemon=True)
+               for b in range(1, k)]
+    for t in threads:
+        t.start()
+    block(0)
+    for t in threads:
+        while t.is_alive():
+            try:
+                t.join()
+            except BaseException as e:  # a Ctrl-C while waiting: the other blocks end first
+                errors.append(e)
+    if errors:
+        raise errors[0]
+
+
 def source_digests(*names: str) -> dict[str, str]:
     """{file name: SHA-256 of its bytes} of this package's source files names: what a
     module of compiled code records of the files whose values it bakes in (numba's

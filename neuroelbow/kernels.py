@@ -11,11 +11,11 @@ trials share the batch: batched and one-at-a-time runs are bit-identical.  Keys
 come from ``numpy.random.SeedSequence`` (see :mod:`neuroelbow.engine`).
 
 The fused loop :func:`simulate` advances the muscles and calls MuJoCo's own
-``mj_step`` (through its C address) for every trial, in parallel over trials, with
-no Python inside the 1 ms step loop.  Its inputs travel grouped by meaning, as
-named tuples (``typing.NamedTuple``; numba types one of arrays and scalars as a
-struct, so compiled code reads its fields by name at no cost, and a call costs
-what the 41 flat arguments did, ~0.1 ms of parallel launch per chunk)::
+``mj_step`` (through its C address) for every trial, in parallel over trials (one
+block of trials per thread, each a GIL-free compiled call), with no Python inside the
+1 ms step loop.  Its inputs travel grouped by meaning, as named tuples
+(``typing.NamedTuple``; numba types one of arrays and scalars as a struct, so
+compiled code reads its fields by name at no cost)::
 
     simulate(k0, k1, dt, plant: PlantIn, muscles: MuscleIn, state: UnitState,
              control: ControlIn, out: Outputs)
@@ -26,7 +26,7 @@ state (updated in place); ``ControlIn`` the controller and the resistive field;
 ``Outputs`` what the loop writes besides the units (record, errors, the
 controller's delay lines).  :func:`conform` casts each scalar field of an input
 group to its annotated type, so every caller compiles (and caches) one
-specialisation.  One rule in parallel kernels: bind every array the prange body
+specialisation.  One rule in numba's parallel kernels: bind every array the prange body
 *writes* to a local before the prange (``hist = out.hist``), or write it inside a
 called, non-inlined @jit function; numba silently drops writes made through a
 named tuple's field inside a parallel loop (numba#5872, numba#7135).
@@ -73,10 +73,10 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
-    "jit.py": "138ca885df748b2887aa4b850986dae8f7ef85c599a0542b6867c888685442df",
+    "jit.py": "c7b82eb62615b7bf1612c2b1085e638251f426c2a1af63b6d3c283c84712f668",
     "kernel_inputs.py": "47bc605847da1a818b128ba93cd3ecd3b72a6bb18188a151b84149731967fa52",
-    "muscle_kernels.py": "b8a3f149efd52c0f48b98c10ee0c4c1a6ecfc1f33b010a3afc6959def6e96389",
-    "control_kernels.py": "36e63ac43d1f8a15dc983cf2be8712c62a5f03a122252a57c2d5d1513b092e46",
+    "muscle_kernels.py": "69e6528c1f1c9c511703ac7ec18cf3345c13b5bdf3158aa61f83dcd1e53705f4",
+    "control_kernels.py": "0a68498aa1c48e9021d53930080774e5911a3c2dc205fce3aa5362bac228b8a8",
 }
 
 
@@ -186,32 +186,40 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
                        control.feedback, control.inverse, control.field, control.batch, out)
 
 
-@pjit
 def closed_loop(k0, k1, dt, plant, muscles, state, kind, e0, plan, fb, inv, fld, batch, out):
-    """simulate's loop, with ControlIn's groups as arguments of their own: numba's
-    parallel loop takes a named tuple of arrays, not a named tuple of such tuples
-    ("scalar type ... given for non scalar argument").  plan, fb and inv None: constant
-    excitations e0 (the branches that test `plan is None` are pruned when numba compiles
-    that specialisation, before typing)."""
-    # Every array the loop body writes is bound to a local here, outside the prange:
-    # numba (0.68, issues numba#5872, numba#7135) drops writes made through a named
-    # tuple's field inside a parallel loop.  Reads through a field are fine, and so
-    # are writes inside a called (non-inlined) function such as muscles_step_trial.
+    """simulate's loop, with ControlIn's groups as arguments of their own.  plan, fb and
+    inv None: constant excitations e0 (the branches that test `plan is None` are pruned
+    when numba compiles that specialisation, before typing).
+
+    The trials run in parallel as contiguous blocks, one per thread (run_blocks: the
+    static schedule numba's parallel loop had), each block one call of the compiled,
+    GIL-free closed_loop_block.  Not a numba parallel loop: its parallel lowering
+    compiled the ~100-line body a second time into a gufunc (measured, cold cache:
+    9.1 s of the isometric run's 22.7 s for this loop), and each trial's arithmetic is
+    the same either way."""
+    nt = plant.addrs.shape[0]
+    count = out.win_n.shape[0] == nt
+    use_emg = out.emg.shape[0] == nt
+    nsens = max(plant.s_angle, plant.s_velocity, plant.s_torque) + 1
+    use_ci = bool(muscles.mp[P_CI_SD] > 0.0) and state.ci.shape[0] == nt
+    run_blocks(lambda i0, i1: closed_loop_block(i0, i1, k0, k1, dt, plant, muscles, state, kind, e0, plan, fb, inv,
+                                                fld, batch, out, count, use_emg, use_ci, nsens), nt)
+
+
+@jit
+def closed_loop_block(i0, i1, k0, k1, dt, plant, muscles, state, kind, e0, plan, fb, inv, fld, batch, out,
+                      count, use_emg, use_ci, nsens):
+    """closed_loop's trials i0..i1-1, one after another (see simulate)."""
     addrs = plant.addrs
     hist, err, det_trial = out.hist, out.err, out.det_trial
     det_f, det_q, det_s = out.det_f, out.det_q, out.det_s
     buf_th, buf_om = out.buf_angle, out.buf_speed
     win_k, win_n = out.win_k, out.win_n
-    count = win_n.shape[0] == addrs.shape[0]
     emg, emg_rect = out.emg, out.emg_rect
-    use_emg = emg.shape[0] == addrs.shape[0]
-    nt = addrs.shape[0]
     nm = muscles.rte.shape[0]
     nu = muscles.rte.shape[1]
-    nsens = max(plant.s_angle, plant.s_velocity, plant.s_torque) + 1
     ci = state.ci
-    use_ci = muscles.mp[P_CI_SD] > 0.0 and ci.shape[0] == nt
-    for i in prange(nt):
+    for i in range(i0, i1):
         qpos = numba.carray(_f64_ptr(addrs[i, A_QPOS]), 1)
         qvel = numba.carray(_f64_ptr(addrs[i, A_QVEL]), 1)
         ctrl = numba.carray(_f64_ptr(addrs[i, A_CTRL]), 2)
@@ -246,10 +254,7 @@ def closed_loop(k0, k1, dt, plant, muscles, state, kind, e0, plan, fb, inv, fld,
             # the common synaptic input (docs/model.md#decision-common-synaptic-input): e becomes what the units receive
             if use_ci:
                 apply_common_input(i, k, e, muscles.keys, ci, muscles.mp)
-            # i as int64: numba types a prange index int64 when it first types the loop and
-            # uint64 in the parallel body it then compiles, so a bare i would compile this
-            # (non-inlined, the largest) function twice, once for a signature never run
-            muscles_step_trial(np.int64(i), t, dt, e, lm, vm, muscles, state, force)
+            muscles_step_trial(i, t, dt, e, lm, vm, muscles, state, force)
             if use_emg:  # the surface EMG: this step's discharges add their MUAPs
                 add_muaps(i, k0, dt, state.out_s, state.ts, out.emg_amp, out.emg_lam, out.emg_fs, emg, emg_rect)
             # --- the resistive field (control_kernels: one function per FIELD_* kind)
@@ -304,7 +309,7 @@ def closed_loop(k0, k1, dt, plant, muscles, state, kind, e0, plan, fb, inv, fld,
                 break
 
 
-simulate.dispatcher = closed_loop.dispatcher
+simulate.dispatcher = closed_loop_block
 
 
 # ========================================================================================

@@ -30,7 +30,7 @@ from .kernel_inputs import *  # noqa: F401,F403
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
-    "jit.py": "138ca885df748b2887aa4b850986dae8f7ef85c599a0542b6867c888685442df",
+    "jit.py": "c7b82eb62615b7bf1612c2b1085e638251f426c2a1af63b6d3c283c84712f668",
     "kernel_inputs.py": "47bc605847da1a818b128ba93cd3ecd3b72a6bb18188a151b84149731967fa52",
 }
 
