@@ -376,19 +376,20 @@ def learn_plans_on_plants(jobs, *, batch: bool = True) -> None:
         plant = j[1]
         key = plan_key(*j[:6], j[6] if len(j) > 6 else 0.0)
         if key not in plant.derived.plans and (id(plant), key) not in todo:
-            got = plan_store.load(plan_store.disk_key(key, plant), j[2].size)
+            dkey = plan_store.disk_key(key, plant)
+            got = plan_store.load(dkey, j[2].size)
             if got is not None:
                 plant.derived.plans.get(key, lambda g=got: g)
             else:
-                todo[(id(plant), key)] = (plant, key, j)
+                todo[(id(plant), key)] = (plant, key, j, dkey)
     items = list(todo.values())
     while items:
         size, group = 0, []
         while items and (not group or size + items[0][2][2].size <= FF_BATCH_STEPS):
             size += items[0][2][2].size
             group.append(items.pop(0))
-        for (plant, key, _), res in zip(group, learn_plans([j for _, _, j in group], batch=batch)):
-            plan_store.save(plan_store.disk_key(key, plant), *res)
+        for (plant, key, _, dkey), res in zip(group, learn_plans([j for _, _, j, _ in group], batch=batch)):
+            plan_store.save(dkey, *res)
             plant.derived.plans.get(key, lambda r=res: r)
 
 

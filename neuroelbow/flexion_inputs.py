@@ -45,6 +45,13 @@ def _external_damping(plant, plan: FlexionPlan, field: Field, theta, w):
     return plant.damping_nms + field.damping_along(theta, w, plan.start_deg)
 
 
+def plan_job(params, plant, plan: FlexionPlan, field: Field) -> tuple:
+    """The feed-forward's learning job of plan against field: (params, plant, theta,
+    w, tau, cc, b_ext), the arguments of feedforward.learn_plan / dynamic_plan."""
+    theta, w, tau, _, _, cc = plan_forces(params, plant, plan, field)
+    return (params, plant, theta, w, tau, cc, _external_damping(plant, plan, field, theta, w))
+
+
 def learn_feedforwards(conditions) -> None:
     """Learn the dynamic feed-forward of every (params, plant, plan, field) of
     conditions whose controller.feedforward is "dynamic" and whose plant does not
@@ -56,9 +63,9 @@ def learn_feedforwards(conditions) -> None:
     for params, plant, plan, field in conditions:
         if params.controller.feedforward != "dynamic":
             continue
-        theta, w, tau, _, _, cc = plan_forces(params, plant, plan, field)
-        _check_feasible(params, plant, theta, tau, cc, field)
-        jobs.append((params, plant, theta, w, tau, cc, _external_damping(plant, plan, field, theta, w)))
+        job = plan_job(params, plant, plan, field)
+        _check_feasible(params, plant, job[2], job[4], job[5], field)
+        jobs.append(job)
     learn_plans_on_plants(jobs)
 
 

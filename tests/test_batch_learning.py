@@ -15,7 +15,7 @@ import pytest
 from neuroelbow import feedforward as ff
 from neuroelbow import kernels as K
 from neuroelbow import movement as mv
-from neuroelbow.flexion_inputs import plan_forces
+from neuroelbow.flexion_inputs import plan_job
 from neuroelbow.params import ModelParams
 from neuroelbow.plant import Plant
 
@@ -38,8 +38,7 @@ def few_levels(monkeypatch):
 
 
 def job(params, plant, plan, field=FIELD):
-    theta, w, tau, _, _, cc = plan_forces(params, plant, plan, field)
-    return (params, plant, theta, w, tau, cc, plant.damping_nms + field.damping_along(theta, w, plan.start_deg))
+    return plan_job(params, plant, plan, field)
 
 
 @pytest.fixture(scope="module")

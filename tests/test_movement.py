@@ -151,8 +151,8 @@ def test_impedance_probe_sees_a_viscous_field(model):
     joint's response to the pulse shifts a unit's recruitment between the twins (a
     force step of ~1.5 N), the second-order fit is poor and says so.  Which levels
     shift a unit depends on the plan's excitations (the co-contraction schedule,
-    docs/model.md#cocontraction-schedule).  Measured with the schedule's lag accounting (issue 20
-    item 8), r2 (damping N m s/rad) at B = 0: 0.952 (0.39), 0.25: 0.75, 0.5: 0.980
+    docs/model.md#cocontraction-schedule).  Measured with the schedule's lag accounting,
+    r2 (damping N m s/rad) at B = 0: 0.952 (0.39), 0.25: 0.75, 0.5: 0.980
     (1.21), 1: 0.65, 3: -2.7, 5: 0.76, and at 2, 4, 6, 8: 0.9987, 0.9992, 0.9994,
     0.9994 (3.02, 4.97, 6.98, 9.02); the pair is two of the latter, 4 apart (the
     earlier schedule's good pair was 0 and 4)."""
@@ -204,7 +204,7 @@ def test_impedance_probe_reports_a_run_that_left_the_range(model):
     and the impedance says it was not measured and why, instead of ending the run.
     The loop is at the edge of its stability there, and which loads tip it over
     depends on the plan's excitations: measured with the co-contraction schedule's
-    lag accounting (issue 20 item 8), the probe leaves the range at 3.9 and 4.0 N m,
+    lag accounting (docs/model.md#cocontraction-schedule), the probe leaves the range at 3.9 and 4.0 N m,
     fits at 4.2 and 4.3 (r2 0.67, 0.82), and trial 0 itself fails at 3.8, 4.1, 4.4
     and 4.5 (the earlier schedule: fits at 4.0-4.1, leaves at 4.2 and 4.4)."""
     import neuroelbow as ne

@@ -15,7 +15,7 @@ import neuroelbow as ne
 from neuroelbow import feedforward as ff
 from neuroelbow import movement as mv
 from neuroelbow import plan_store
-from neuroelbow.flexion_inputs import plan_forces
+from neuroelbow.flexion_inputs import plan_job
 from neuroelbow.params import ModelParams
 
 # a short plan (0.5 s of flexion): learning it takes about a second
@@ -39,9 +39,7 @@ def learned(monkeypatch):
 
 
 def job(model, plan=PLAN, field=FIELD):
-    theta, w, tau, _, _, cc = plan_forces(model.params, model.plant, plan, field)
-    b = model.plant.damping_nms + field.damping_along(theta, w, plan.start_deg)
-    return (model.params, model.plant, theta, w, tau, cc, b)
+    return plan_job(model.params, model.plant, plan, field)
 
 
 def test_a_new_process_reads_the_learned_plan_bit_for_bit(store, learned):
