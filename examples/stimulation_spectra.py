@@ -2,7 +2,7 @@
 
 The paper's "interval" rule holds each inter-spike interval's stimulation until the
 next discharge, so a unit at a steady rate gives a steady force; under "pulse" each
-discharge raises the unit's Ca2+ by a fixed step (pool.stimulation = "pulse", the
+discharge raises the unit's Ca2+ by a step (pool.stimulation = "pulse", the
 shipped set `pulse`) and the force ripples at the firing rate.  This runs the
 isometric protocol (the flexor at constant excitation, the joint held, seed 0) at
 E = 5 and E = 20 under both rules and prints a Markdown table per level and rule:

@@ -250,8 +250,12 @@ def _floor(params, plant, protocol):
     lm = np.full((ntrials, 2), params.muscle.l_mtc_ref_m)
     fh = np.zeros((ntrials, 2, nsteps))
 
+    built = {}  # each parameter set's constants, built once (a pulse area's table takes ~0.2 s)
+
     def muscles(p=params):
-        st, (rte, fmax, kse), mp = engine.build_state(p, keys, e, lm, dt=plant.dt)
+        if p not in built:
+            built[p] = K.muscle_constants(p, plant.dt, 2)
+        st, (rte, fmax, kse), mp = engine.build_state(p, keys, e, lm, dt=plant.dt, constants=built[p])
         K.run_muscles(nsteps, plant.dt, e, lm, K.MuscleIn(rte=rte, fmax=fmax, kse=kse, keys=keys, mp=mp,
                                                             isi_cv=np.full(2, mp[K.P_CV]),
                                                             rate_mode=np.zeros(2, np.uint8)), st, fh)

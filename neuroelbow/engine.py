@@ -168,7 +168,8 @@ def build_state(params: ModelParams, keys: np.ndarray, e_init: np.ndarray, lmtc:
     c = np.ones((T, M, U), dtype=np.uint64)  # draw 0 was the phase
     st = State(g=g.copy(), l=lce.reshape(T, M, U), n=n.copy(), tn=tn, c=c,
                out_f=np.zeros((T, M, U)), out_q=np.zeros((T, M, U)),
-               out_s=np.zeros((T, M, U), dtype=np.uint8), ci=np.zeros((T, M, 2)), ts=np.zeros((T, M, U)))
+               out_s=np.zeros((T, M, U), dtype=np.uint8), out_j=np.zeros((T, M, U)), ci=np.zeros((T, M, 2)),
+               ts=np.zeros((T, M, U)))
     return st, (rte, fmax, kse), mp
 
 
@@ -261,6 +262,10 @@ def run(params: ModelParams, plant: Plant, keys: np.ndarray, nsteps: int, *,
     cvs = np.full(2, params.pool.isi_cv) if isi_cv is None else np.asarray(isi_cv, float).reshape(2)
     if not (np.all(np.isfinite(cvs)) and np.all((cvs >= 0) & (cvs <= 0.5))):
         raise ValueError(f"isi_cv={isi_cv!r} must be two CVs in [0, 0.5]")
+    pool = params.pool
+    if pool.stimulation == "pulse" and pool.pulse_area == "matched" and np.any((cvs != 0) & (cvs != pool.isi_cv)):
+        raise ValueError(f"isi_cv={isi_cv!r}: under pool.pulse_area='matched' each muscle's ISI CV must be 0 or "
+                         f"pool.isi_cv={pool.isi_cv!r}, the CV its pulse area is matched at")
     muscles = K.conform(K.MuscleIn(rte=rte, fmax=fmax, kse=kse, keys=keys, mp=mp, isi_cv=cvs,
                                    rate_mode=np.asarray(rate_mode, dtype=np.uint8).reshape(2)))
     trials = plant.make_trials(T, isometric=isometric, theta0_rad=theta0)

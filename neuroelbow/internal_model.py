@@ -206,7 +206,7 @@ def _workers(lengths, n):
     return order, bounds
 
 
-_STATE_ROWS = ("g", "l", "n", "tn", "c", "out_f", "out_q", "out_s")
+_STATE_ROWS = ("g", "l", "n", "tn", "c", "out_f", "out_q", "out_s", "out_j")
 
 
 def _run_batch(reqs):

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .params import ModelParams
-from .pool import peak_forces, recruitment_thresholds, tendon_stiffness
+from .pool import peak_forces, pulse_area_gains, recruitment_thresholds, tendon_stiffness
 
 
 # --- indices into the constant vector mp -------------------------------------------------
@@ -36,7 +36,11 @@ from .pool import peak_forces, recruitment_thresholds, tendon_stiffness
 (P_QREST,) = range(31, 32)
 # the stimulation rule (pool.stimulation, docs/model.md#stimulation-pulse): its code
 # (STIM_*) and, for "pulse", the rise of gamma at each discharge (mol/l; 0 for "interval")
-(P_STIM, P_PULSE_JUMP, NPARAM) = range(32, 35)
+# before pool.pulse_area's factor, and that factor tabulated on PULSE_GAIN_POINTS evenly
+# spaced drives E - RTE from 0 (P_PULSE_DSTEP apart, units of E; held beyond the last)
+PULSE_GAIN_POINTS = 33
+(P_STIM, P_PULSE_JUMP, P_PULSE_DSTEP, P_PULSE_GAIN) = range(32, 36)
+NPARAM = P_PULSE_GAIN + PULSE_GAIN_POINTS
 QREST_OFF = -1.0
 # "zero": q = (rho gamma)^3 / (1 + (rho gamma)^3); below 1e-9 (gamma < ~2e-8 mol/l, a
 # silent unit ~1.2 s after its last discharge, or never recruited: q = 0) the unit is
@@ -111,8 +115,14 @@ def pack_params(params: ModelParams, dt: float | None = None) -> np.ndarray:
     mp[P_CV_MODEL] = CV_MODELS[p.isi_cv_model]
     mp[P_CV_FLOOR], mp[P_CV_EXCESS], mp[P_CV_DECAY] = p.isi_cv_floor, p.isi_cv_excess, p.isi_cv_decay_e
     mp[P_STIM] = STIMULATIONS[p.stimulation]
+    mp[P_PULSE_DSTEP] = 1.0
+    mp[P_PULSE_GAIN:] = 1.0
     if p.stimulation == "pulse":
         mp[P_PULSE_JUMP] = pulse_jump_mol_l(params)
+        if p.pulse_area == "matched" and dt is not None:  # (without a step no discharge is simulated)
+            drives = pulse_gain_drives(p)
+            mp[P_PULSE_DSTEP] = drives[1] - drives[0]
+            mp[P_PULSE_GAIN:] = pulse_area_gains(p, m, dt, drives)
     if p.common_input_sd > 0.0 and dt is not None:
         b, a = common_input_filter(p.common_input_cutoff_hz, dt)
         mp[P_CI_SD], mp[P_CI_RHO] = p.common_input_sd, p.common_input_correlation
@@ -145,6 +155,17 @@ def pulse_jump_mol_l(params: ModelParams) -> float:
     nFR s, brief against tau_act, through the rising branch of eq. 1, so that gamma's
     mean at any discharge train is the interval rule's c FR / (2 FR_max)."""
     return params.muscle.c_mol_l / (2.0 * params.pool.max_rate_pps * params.muscle.tau_rel_s)
+
+
+def pulse_gain_drives(pool) -> np.ndarray:
+    """The drives E - RTE (units of E) at which pool.pulse_area = "matched" tabulates its
+    factor (PULSE_GAIN_POINTS, evenly from 0): up to where the rate saturates at FR_max
+    and, under isi_cv_model "moritz2005", the CV's excess has fallen to e^-8 (3e-4) of
+    itself, at most E_MAX; beyond the last the factor is held."""
+    hi = (pool.max_rate_pps - pool.min_rate_pps) / pool.rate_gain_pps
+    if pool.isi_cv_model == "moritz2005":
+        hi = max(hi, 8.0 * pool.isi_cv_decay_e)
+    return np.linspace(0.0, min(max(hi, 1e-6), E_MAX), PULSE_GAIN_POINTS)
 
 
 def unit_constants(params: ModelParams, n_muscles: int = 2):
@@ -206,6 +227,9 @@ class UnitState(NamedTuple):
     out_f: np.ndarray  # tendon force (N)
     out_q: np.ndarray  # active state q
     out_s: np.ndarray  # uint8: the discharges in the step (0 or 1 while dt < pool.refractory_s)
+    # the rise of gamma (mol/l) the step's discharges give after its Euler step: written
+    # by the step's discharge pass under pool.stimulation "pulse", 0 under "interval"
+    out_j: np.ndarray
     ci: np.ndarray = _NO_CI  # (T, M, 2) common-input filter state
     # (T, M, U) the time (s) of the unit's discharge within the last step, where out_s
     # is 1 (the surface EMG's MUAPs start there: neuroelbow.emg); recorded only when

@@ -31,7 +31,7 @@ from .kernel_inputs import *  # noqa: F401,F403
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
     "jit.py": "c7b82eb62615b7bf1612c2b1085e638251f426c2a1af63b6d3c283c84712f668",
-    "kernel_inputs.py": "47bc605847da1a818b128ba93cd3ecd3b72a6bb18188a151b84149731967fa52",
+    "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
 }
 
 
@@ -142,6 +142,19 @@ def isi_cv_moritz(drive, mp):
     """ISI CV at excitation drive = E - RTE above a unit's threshold (Moritz et al.
     2005): floor + excess exp(-drive / decay)."""
     return mp[P_CV_FLOOR] + mp[P_CV_EXCESS] * math.exp(-drive / mp[P_CV_DECAY])
+
+
+@ijit
+def pulse_gain(drive, cv, mp):
+    """pool.pulse_area's factor on a pulse at drive = E - RTE (docs/model.md#decision-pulse-area):
+    1 for a muscle without ISI noise (cv = 0), else mp's table (kernel_inputs.pack_params)
+    interpolated linearly, held beyond its last drive."""
+    if cv == 0.0:
+        return 1.0
+    x = drive / mp[P_PULSE_DSTEP]
+    j = min(int(x), PULSE_GAIN_POINTS - 2)
+    w = min(x - j, 1.0)
+    return mp[P_PULSE_GAIN + j] + w * (mp[P_PULSE_GAIN + j + 1] - mp[P_PULSE_GAIN + j])
 
 
 @ijit
@@ -325,7 +338,7 @@ def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
 
     Stimulation (docs/model.md#stimulation-pulse): under pool.stimulation "pulse"
     (mp[P_STIM] = STIM_PULSE) a discharge holds no nFR: gamma rises by mp[P_PULSE_JUMP]
-    in the step it falls in and otherwise decays with tau_rel (a unit recruited at t = 0
+    (times pool.pulse_area's factor, pulse_gain) in the step it falls in and otherwise decays with tau_rel (a unit recruited at t = 0
     keeps its initial held nFR until its first discharge); out_s counts the step's
     discharges.
 
@@ -343,14 +356,14 @@ def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
     rounding does not depend on vector width.
     """
     rte, fmax, kse, keys, mp = mus.rte, mus.fmax, mus.kse, mus.keys, mus.mp
-    n, tn, c, out_s = st.n, st.tn, st.c, st.out_s
+    n, tn, c, out_s, out_j = st.n, st.tn, st.c, st.out_s, st.out_j
     g, l, out_f, out_q = st.g, st.l, st.out_f, st.out_q
     gain, mfr, frmax, refr = mp[P_GAIN], mp[P_MFR], mp[P_FRMAX], mp[P_REFR]
     slack, cmax, t_act, t_rel = mp[P_SLACK], mp[P_C], mp[P_TAU_ACT], mp[P_TAU_REL]
     qrest = mp[P_QREST]
     # pool.stimulation (docs/model.md#stimulation-pulse): under "pulse" each discharge
-    # raises gamma by jump (mol/l) in the step it falls in, no nFR held between them;
-    # under "interval" jump = 0 and the held nFR is the stimulation (the paper)
+    # raises gamma by jump (mol/l; times pool.pulse_area's factor) after the step it falls
+    # in, no nFR held between them; under "interval" the held nFR is the stimulation (the paper)
     pulse = mp[P_STIM] == STIM_PULSE
     jump = mp[P_PULSE_JUMP]
     t_end = t + dt
@@ -360,7 +373,7 @@ def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
     for m in range(rte.shape[0]):
         em = e[m]
         lm = lmtc[m]
-        rv, kv, nv, tv, cnt, sv = rte[m], keys[i, m], n[i, m], tn[i, m], c[i, m], out_s[i, m]
+        rv, kv, nv, tv, cnt, sv, jv = rte[m], keys[i, m], n[i, m], tn[i, m], c[i, m], out_s[i, m], out_j[i, m]
         cv = mus.isi_cv[m]
         rate = mus.rate_mode[m] != 0
         for u in range(nu):
@@ -393,11 +406,14 @@ def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
                         spiked += 1
                     if pulse and spiked:  # no held stimulation once the pulses start
                         nv[u] = 0.0
+                        jv[u] = jump * pulse_gain(em - r, cv, mp) * spiked
                     tv[u] = tnu
             else:
                 tv[u] = np.inf
                 nv[u] = 0.0
             sv[u] = spiked
+            if pulse and not spiked:
+                jv[u] = 0.0
         gv, lv, fv, qv, fm, ks = g[i, m], l[i, m], out_f[i, m], out_q[i, m], fmax[m], kse[m]
         vm = vmtc[m]
         for u in range(nu):
@@ -418,7 +434,7 @@ def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
             zd = den * fq
             cn = cmax * nv[u]
             tau = t_act if cn >= gamma else t_rel
-            gv[u] = gamma + dt * (cn - gamma) / tau + jump * sv[u]  # "interval": + 0.0, exactly gamma's step
+            gv[u] = gamma + dt * (cn - gamma) / tau + jv[u]  # "interval": + 0.0, exactly gamma's step
             # a resting unit (q <= qrest; never with the paper's q0 floor, qrest = -1):
             # no force, and its CE follows l_mtc with the tendon at slack (f, v above
             # are 0/0 there and discarded by the select, which keeps the loop SIMD)
@@ -445,7 +461,8 @@ def step_muscles(t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn, c,
     out_f (tendon force, N), out_q (active state), out_s (discharged, uint8): (T, M, U)."""
     mus = MuscleIn(rte, fmax, kse, keys, mp, np.full(rte.shape[0], mp[P_CV]), np.zeros(rte.shape[0], np.uint8))
     # no common input here, no discharge times (numba's constructor takes no defaults: every field given)
-    st = UnitState(g, l, n, tn, c, out_f, out_q, out_s, np.zeros((0, e.shape[1], 2)), np.zeros((0, 0, 0)))
+    st = UnitState(g, l, n, tn, c, out_f, out_q, out_s, np.zeros(g.shape), np.zeros((0, e.shape[1], 2)),
+                   np.zeros((0, 0, 0)))
     for i in prange(e.shape[0]):
         muscles_step_trial(i, t, dt, e[i], lmtc[i], np.zeros(e.shape[1]), mus, st, force[i])
 

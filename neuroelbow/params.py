@@ -46,6 +46,7 @@ def _named(desc):
 
 
 STIMULATION_RULES = ("interval", "pulse")
+PULSE_AREAS = ("matched", "steady")
 
 
 class _Validated:
@@ -112,9 +113,16 @@ class PoolParams(_Validated):
         STIMULATION_RULES, source="'interval' (the paper, docs/model.md#discharge-process): each ISI holds the "
         "stimulation nFR = 1 / (2 FR_max ISI) until the next discharge, so a unit at a steady rate gives a "
         "steady force; 'pulse': each discharge delivers a one-step stimulation pulse of area "
-        "(tau_act / tau_rel) / (2 FR_max) nFR s into eq. 1 (Hatze's stimulation as a pulse train), which "
-        "gives the interval rule's mean Ca2+ concentration at a steady rate and an unfused tetanus that "
+        "(tau_act / tau_rel) / (2 FR_max) nFR s (times pulse_area's factor) into eq. 1 (Hatze's stimulation as "
+        "a pulse train), which gives the interval rule's mean Ca2+ concentration at a steady rate and an unfused tetanus that "
         "fuses as the rate rises (docs/model.md#stimulation-pulse)")), recorded="when set"))
+    pulse_area: str = field(default="matched", metadata=dict(_named(Choice(
+        PULSE_AREAS, source="DECISION (docs/model.md#decision-pulse-area), read under stimulation 'pulse' only: "
+        "'matched' scales each pulse's area by the factor (4.6-5.6 % above 1 at CV 0.2) that gives a unit "
+        "at a steady drive, with its ISI noise, the interval rule's mean Ca2+ concentration, so the pulse "
+        "rule keeps the paper model's mean force and changes only its time course; 'steady' keeps the "
+        "noise-free area (tau_act / tau_rel) / (2 FR_max), equal to the interval rule's mean Ca2+ at a "
+        "noise-free rate only")), recorded="when set"))
 
     def _extra_checks(self):
         if self.max_rate_pps < self.min_rate_pps:

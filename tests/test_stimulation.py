@@ -8,8 +8,12 @@ dropped; all runs shared by a module fixture):
 
 * the mean force: equal to the interval rule's without ISI noise (the pulse's area is
   derived so that a unit at a steady rate has the interval rule's mean Ca2+), and,
-  with the paper's ISI noise, unmoved by the noise while the interval rule's rises:
-  the difference between the rules with noise is the interval rule's own noise bias;
+  with the paper's ISI noise, equal to it under pool.pulse_area = "matched" (the
+  default, the issue's criterion), while with the noise-free area ("steady") the
+  pulse rule's mean is unmoved by the noise and the interval rule's rises: the
+  interval rule's own noise bias, which "matched" copies;
+* the matched area's factor: its event-driven computation against the kernel's
+  recurrence stepped one step at a time;
 * the force now ripples at the firing rate: at E = 5 the share of its variance in
   6-20 Hz is at least 3x the interval rule's (the issue's criterion);
 * fusion: a unit's relative ripple falls as its rate rises;
@@ -17,6 +21,7 @@ dropped; all runs shared by a module fixture):
   value refused in one line with exit 2.
 """
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -53,8 +58,9 @@ def _run(model, isi_cv, detail_trial=-1):
 def runs():
     base = ne.Model()
     pulse = base.replace(pool={"stimulation": "pulse"})
+    steady = pulse.replace(pool={"pulse_area": "steady"})
     out = {}
-    for name, model in (("interval", base), ("pulse", pulse)):
+    for name, model in (("interval", base), ("pulse", pulse), ("steady", steady)):
         out[name, 0.2] = _run(model, 0.2)[0]
         # noise-free; the detail trial is the first at E = 20 (units from 8 to 34 pps)
         out[name, 0.0], res, k0 = _run(model, 0.0, detail_trial=TRIALS)
@@ -90,22 +96,90 @@ def test_pulse_mean_force_equals_the_interval_rule_without_isi_noise(runs, E):
 
 
 @pytest.mark.parametrize("E", LEVELS)
-def test_isi_noise_moves_the_interval_rules_mean_force_not_the_pulses(runs, E):
-    """With the paper's ISI noise (CV 0.2) the two rules' mean forces differ by the
-    interval rule's own noise bias: holding a noisy nFR through eq. 1's asymmetric time
-    constants (rising with tau_act, falling with tau_rel = 2 tau_act) raises its mean
-    gamma above c <nFR> by E[(c nFR - gamma)+] (5-7 % for one unit at 8-42 pps), while
-    under the pulse rule gamma is linear in the discharge train, so its mean depends on
-    the rate alone.  Measured (4 trials x 5 s): interval +5.4 % at E = 5 and +2.2 % at
-    E = 20 with the noise on, pulse -0.3 % and -0.3 %.  Bounds: the pulse's shift
+def test_isi_noise_moves_the_interval_rules_mean_force_not_the_steady_pulses(runs, E):
+    """The control for the matched area: with the noise-free area (pulse_area =
+    "steady") and the paper's ISI noise (CV 0.2) the two rules' mean forces differ by
+    the interval rule's own noise bias: holding a noisy nFR through eq. 1's asymmetric
+    time constants (rising with tau_act, falling with tau_rel = 2 tau_act) raises its
+    mean gamma above c <nFR> (4.6-5.6 % for one unit at 8-42 pps), while under the
+    pulse rule gamma is linear in the discharge train, so its mean depends on the rate
+    alone.  Measured (4 trials x 5 s): interval +5.4 % at E = 5 and +2.2 % at E = 20
+    with the noise on, steady pulse -0.3 % and -0.3 %.  Bounds: the pulse's shift
     within 1 % (the noisy mean's standard error is 0.15 %: ~6 SE), the interval rule's
     at least 1.5 % (at E = 20 that is ~5 of its 0.07 % standard errors below the measured 2.2 %)."""
-    pulse_noisy, se = _mean(runs["pulse", 0.2][E])
-    pulse_free, _ = _mean(runs["pulse", 0.0][E])
+    pulse_noisy, se = _mean(runs["steady", 0.2][E])
+    pulse_free, _ = _mean(runs["steady", 0.0][E])
     int_noisy, _ = _mean(runs["interval", 0.2][E])
     int_free, _ = _mean(runs["interval", 0.0][E])
     assert abs(pulse_noisy / pulse_free - 1.0) < 0.01, (pulse_noisy, pulse_free, se)
     assert int_noisy / int_free - 1.0 > 0.015, (int_noisy, int_free)
+
+
+@pytest.mark.parametrize("E", LEVELS)
+def test_matched_pulse_mean_force_is_the_interval_rules_with_isi_noise(runs, E):
+    """The issue's criterion, on the defaults (pulse_area = "matched"): with the paper's
+    ISI noise the pulse rule's mean force equals the interval rule's (measured +0.10 %
+    at E = 5, +0.11 % at E = 20; the steady area gave -5.1 % and -2.3 %).  The factor
+    matches the mean Ca2+ unit by unit; what it leaves is the curvature of q(gamma) over
+    the two rules' different fluctuations (the noise-free rules differ by 0.35 %).
+    Bound 1 %: that residual plus ~4 standard errors of the difference (0.15 % and
+    0.13 % at E = 5)."""
+    pulse, se_p = _mean(runs["pulse", 0.2][E])
+    interval, se_i = _mean(runs["interval", 0.2][E])
+    assert abs(pulse / interval - 1.0) < 0.01, (pulse, interval, se_p, se_i)
+
+
+def test_without_isi_noise_the_matched_area_is_the_steady_one(runs):
+    """Without ISI noise there is no bias to match: the factor is exactly 1 (the kernel
+    takes 1 for a muscle whose CV is 0), so both areas give the same forces bit for bit."""
+    for E in LEVELS:
+        np.testing.assert_array_equal(runs["pulse", 0.0][E], runs["steady", 0.0][E])
+    assert not np.array_equal(runs["pulse", 0.2][5.0], runs["steady", 0.2][5.0])
+
+
+def test_the_matched_factor_is_the_kernels_recurrence_stepped():
+    """pool.pulse_area_gains solves the kernel's Ca2+ recurrence interval by interval
+    (geometric sums).  Here the same recurrence is stepped 1 ms at a time, on trains
+    drawn independently (another seed): gamma + dt (s - gamma) / tau under the interval
+    rule (s = 1 / ISI held from the discharge's step, tau = tau_act where s >= gamma,
+    else tau_rel), and for the pulse rule the discharge rate.  At 8 and 20.6 pps
+    (drives 0 and 9.26) with CV 0.2, 64 trains x 40 s, the ratio of the means is the
+    table's within 0.2 % (the stepped estimate's standard error, over its trains, is
+    ~0.03 %, the table's ~0.015 %; the rest is the ISI draw's discretisation at
+    sub-step level, which both share).  And without noise the factor is 1."""
+    from neuroelbow.params import ModelParams
+    from neuroelbow.pool import pulse_area_gains
+
+    p = ModelParams()
+    dt, tau_act, tau_rel = 1e-3, p.muscle.tau_act_s, p.muscle.tau_rel_s
+    drives = np.array([0.0, 9.26])
+    table = pulse_area_gains(p.pool, p.muscle, dt, drives)
+    rng = np.random.default_rng(7)
+    fr = np.minimum(p.pool.min_rate_pps + p.pool.rate_gain_pps * drives, p.pool.max_rate_pps)[:, None]
+    ntr, nsteps, burn = 64, 40_000, 2_000
+    shape = (fr.shape[0], ntr)
+    t_next = rng.uniform(0, 1, shape) / fr  # first discharges at random phases
+    s = np.broadcast_to(fr, shape).copy()
+    g = s.copy()
+    total, count = np.zeros(shape), np.zeros(shape)
+    for k in range(nsteps):
+        t_end = (k + 1) * dt
+        fire = t_next < t_end
+        while fire.any():  # a discharge in this step: the next interval's level, from this step on
+            isi = np.maximum((1.0 + p.pool.isi_cv * rng.standard_normal(shape)) / fr, p.pool.refractory_s)
+            s = np.where(fire, 1.0 / isi, s)
+            if k >= burn:
+                count += fire
+            t_next = np.where(fire, t_next + isi, t_next)
+            fire = t_next < t_end
+        if k >= burn:
+            total += g
+        g = g + dt * (s - g) / np.where(s >= g, tau_act, tau_rel)
+    rate = count.sum(axis=1) / ((nsteps - burn) * dt * ntr)
+    stepped = total.sum(axis=1) / ((nsteps - burn) * ntr) / rate
+    np.testing.assert_allclose(stepped, table, rtol=2e-3)
+    assert np.all(table > 1.03)
+    assert np.all(pulse_area_gains(dataclasses.replace(p.pool, isi_cv=0.0), p.muscle, dt, drives) == 1.0)
 
 
 def test_pulse_force_ripples_at_the_firing_rate(runs):
