@@ -159,11 +159,11 @@ def _scheduler_spec(spec) -> int | None:
 def _check_scheduler(spec) -> None:
     """spec checked, and an address probed (it must answer as a Dask scheduler, within
     the connect timeout), before anything is written."""
-    from .cluster import check_scheduler, probe_scheduler
+    from . import cluster
 
-    kind, where = check_scheduler(spec)
+    kind, where = cluster.check_scheduler(spec)
     if kind == "tcp":
-        probe_scheduler(spec, *where)
+        cluster.probe_scheduler(spec, *where, timeout_s=cluster.CONNECT_TIMEOUT_S)
 
 
 def _scheduler(spec):

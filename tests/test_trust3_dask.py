@@ -125,7 +125,8 @@ def test_local_cluster_runs_with_8786_and_8787_taken(tiny, tmp_path):
                 c.settimeout(5)
                 assert c.connect_ex(("127.0.0.1", port)) == 0, f"port {port} is not busy"
         out = tmp_path / "out"
-        p = subprocess.run([*CLI, "study", str(tiny), "--out", str(out), "--scheduler", "local:2"], env=ENV,
+        # one worker: the ports are the scheduler's and its dashboard's, whatever the workers
+        p = subprocess.run([*CLI, "study", str(tiny), "--out", str(out), "--scheduler", "local:1"], env=ENV,
                            capture_output=True, text=True, timeout=STUDY_TIMEOUT_S)
     finally:
         for s in held:
@@ -232,18 +233,40 @@ def servers():
         srv.server_close()
 
 
+def test_a_hung_http_server_as_scheduler_is_one_line_within_the_timeout(servers, tiny, tmp_path, monkeypatch,
+                                                                       capsys):
+    """An HTTP server (it waits for a request, so it sends no handshake) hung the
+    command past 60 s: now `neuroelbow study --scheduler` gives one line, exit 2, once
+    the connect timeout has passed, and --out is never created.  In this process
+    (cli.main), with the timeout set to 2 s (the README's 20 s the same code path):
+    the other kinds below run the command as a user does."""
+    from neuroelbow import cluster
+    from neuroelbow.cli import main
+
+    web, _ = servers
+    monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 2.0)
+    spec, out = f"tcp://127.0.0.1:{web}", tmp_path / "out"
+    t0 = time.monotonic()
+    assert main(["study", str(tiny), "--out", str(out), "--scheduler", spec]) == 2
+    elapsed = time.monotonic() - t0
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith(f"neuroelbow: error: --scheduler {spec!r} "), err
+    assert "sent no Dask handshake within 2 s" in err[0], err
+    assert not out.exists()
+    assert 2.0 <= elapsed < 2.0 + 5.0, elapsed  # 5 s: the study's check on a loaded machine
+
+
 @pytest.mark.parametrize("kind, needle", [
-    pytest.param("http-server", "sent no Dask handshake within", marks=pytest.mark.slow),  # waits out the timeout
     ("answers-400", "answered b'HTTP/1.1'"),
     ("http-scheme", "is not a Dask scheduler's address (http://)"),
     ("inproc", "is not a Dask scheduler's address (inproc://)"),
 ])
 def test_a_scheduler_that_is_not_dask_is_one_line(kind, needle, servers, tiny, tmp_path):
-    """An HTTP server hung past 60 s, a 400-answering proxy raised _ArrayMemoryError,
-    http:// and inproc:// ValueError tracebacks: now one line, exit 2, within the
-    connect timeout (plus this machine's start-up), and --out is never created."""
+    """A 400-answering proxy raised _ArrayMemoryError, http:// and inproc:// ValueError
+    tracebacks: now one line, exit 2, within the connect timeout (plus this machine's
+    start-up), and --out is never created (the hung HTTP server: the test above)."""
     web, bad = servers
-    spec = {"http-server": f"tcp://127.0.0.1:{web}", "answers-400": f"127.0.0.1:{bad}",
+    spec = {"answers-400": f"127.0.0.1:{bad}",
             "http-scheme": f"http://127.0.0.1:{web}", "inproc": "inproc://x"}[kind]
     out = tmp_path / "out"
     t0 = time.monotonic()
