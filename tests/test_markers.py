@@ -21,7 +21,6 @@ SLOW = [
     "test_examples.py::test_feedforward_tracking",
     "test_examples.py::test_sweep_dataframe",
     "test_trust3_dask.py::test_local_cluster_runs_with_8786_and_8787_taken",
-    "test_trust3_dask.py::test_a_scheduler_that_is_not_dask_is_one_line[http-server]",
     "test_trust3_dask.py::test_sigkill_of_view_web_takes_its_rerun_server_with_it",
     "test_errors.py::test_catalogue_shows_what_the_command_prints",
     "test_cli.py::test_flex_and_sweep_json_shape",
@@ -38,7 +37,6 @@ SLOW = [
     "test_movement.py::test_mechanisms_are_off_by_default_and_do_what_they_say",
     "test_readme_python.py::test_guide_python_blocks_run",
     "test_trust3_study.py::test_interrupted_the_moment_the_recorded_chunks_part_appears",
-    "test_pool.py::test_isi_cv_is_0p2",
     "test_feedforward.py::test_feedforward_alone_tracks_the_plan[2.0]",
     "test_passive.py::test_passive_set_flexion_at_2_deg_s_finishes_and_tracks",
 ]

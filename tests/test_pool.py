@@ -57,7 +57,6 @@ def _isi_samples(params, e, unit, trials, seconds, seed=3):
     return np.concatenate([np.diff(ts)[1:] for ts in times])
 
 
-@pytest.mark.slow
 def test_isi_cv_is_0p2(params):
     """Empirical ISI CV at constant E.  Unit 10 at E = 20 fires at
     1.36 (20 - RTE10) + 8 = 33.3 pps; 30 trials x 2.5 s give ~2300 ISIs.  The
