@@ -70,11 +70,32 @@ def test_isometric_json_shape(tmp_path):
     (["isometric", "--excitation", "5", "--seed", "abc"], "--seed"),
     (["isometric", "--excitation", "5", "--json", "/no/such/dir/x.json"], "does not exist"),
 ])
-def test_bad_input_is_one_line_exit_2(tmp_path, args, needle):
-    p = run_cli(*args, cwd=tmp_path)
-    assert p.returncode == 2
-    assert "Traceback" not in p.stderr
-    assert needle in p.stderr
+def test_bad_input_is_one_line_exit_2(tmp_path, args, needle, monkeypatch, capsys):
+    """Through the command line's main in this process (the same code a user's process
+    runs; the first case also as a process of its own: the test below)."""
+    code, err = main_in(tmp_path, args, monkeypatch, capsys)
+    assert code == 2
+    assert "Traceback" not in err
+    assert needle in err
+    assert len(err.strip().splitlines()) == 1, err
+
+
+def main_in(cwd, args, monkeypatch, capsys):
+    """(exit status, stderr) of neuroelbow.cli.main(args) run in cwd, in this process."""
+    from neuroelbow.cli import main
+
+    monkeypatch.chdir(cwd)
+    capsys.readouterr()
+    try:
+        code = main(list(args))
+    except SystemExit as e:
+        code = e.code
+    return code, capsys.readouterr().err
+
+
+def test_a_bad_input_is_one_line_exit_2_in_a_process_of_its_own(tmp_path):
+    p = run_cli("isometric", "--excitation", "5,,x", cwd=tmp_path)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "--excitation" in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1, p.stderr
 
 
@@ -129,18 +150,21 @@ def test_flex_and_sweep_json_shape(tmp_path):
     (["flex", "--field", "spring"], "--field"),
     (["sweep", "--speeds", ""], "--speeds"),
 ])
-def test_bad_flex_input_is_one_line_exit_2(tmp_path, args, needle):
-    p = run_cli(*args, cwd=tmp_path)
-    assert p.returncode == 2 and "Traceback" not in p.stderr and needle in p.stderr
-    assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+def test_bad_flex_input_is_one_line_exit_2(tmp_path, args, needle, monkeypatch, capsys):
+    code, err = main_in(tmp_path, args, monkeypatch, capsys)
+    assert code == 2 and "Traceback" not in err and needle in err
+    assert len(err.strip().splitlines()) == 1, err
 
 
 @pytest.mark.slow
-def test_rrd_flags_write_verified_recordings(tmp_path):
-    """--rrd on isometric, flex and sweep writes a recording that rerun's own verifier accepts."""
-    import shutil
-
+def test_rrd_flags_write_verified_recordings(tmp_path, monkeypatch, capsys):
+    """--rrd on isometric, flex and sweep writes a recording that rerun's own verifier
+    accepts (the runs through the command line's main in this process, in tmp_path;
+    the verifier is rerun's own program)."""
+    from neuroelbow.cli import main
     from neuroelbow.viz.record import rerun_executable
+
+    monkeypatch.chdir(tmp_path)
 
     runs = {
         "iso.rrd": ["isometric", "--excitation", "10", "--trials", "2", "--duration", "0.5", "--discard", "0.1",
@@ -151,12 +175,12 @@ def test_rrd_flags_write_verified_recordings(tmp_path):
     }
     q = quick_params(tmp_path)
     for name, args in runs.items():
-        p = run_cli(*args, "--rrd", name, *(q if args[0] != "isometric" else ()), cwd=tmp_path)
-        assert p.returncode == 0, p.stderr
-        assert f"wrote {name}" in p.stdout
+        capsys.readouterr()
+        assert main([*args, "--rrd", name, *(q if args[0] != "isometric" else ())]) == 0
+        assert f"wrote {name}" in capsys.readouterr().out
         v = subprocess.run([str(rerun_executable()), "rrd", "verify", name], cwd=tmp_path, capture_output=True,
                            text=True, env=dict(os.environ, RERUN_ANALYTICS="false"), timeout=300)
         assert v.returncode == 0, v.stdout + v.stderr
     assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
-    p = run_cli("flex", "--trial", "5", "--trials", "2", "--rrd", "x.rrd", cwd=tmp_path)
-    assert p.returncode == 2 and "--trial 5 must be < 2" in p.stderr
+    assert main(["flex", "--trial", "5", "--trials", "2", "--rrd", "x.rrd"]) == 2
+    assert "--trial 5 must be < 2" in capsys.readouterr().err

@@ -33,7 +33,6 @@ SLOW = [
     "test_ce_update.py::test_eccentric_force_converges_with_the_time_step[20]",
     "test_trust.py::test_json_records_the_mjcf_and_replays_from_anywhere",
     "test_reproducibility.py::test_replay_from_own_json_is_identical[flex]",
-    "test_reproducibility.py::test_replay_detects_a_changed_number",
     "test_movement.py::test_mechanisms_are_off_by_default_and_do_what_they_say",
     "test_readme_python.py::test_guide_python_blocks_run",
     "test_trust3_study.py::test_interrupted_the_moment_the_recorded_chunks_part_appears",

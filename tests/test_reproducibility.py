@@ -23,37 +23,46 @@ def cli(*args, cwd):
     pytest.param(["flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "2", "--resistance", "0.5",
                   "--seed", "3"], marks=pytest.mark.slow),
 ])
-def test_replay_from_own_json_is_identical(tmp_path, args):
+def test_replay_from_own_json_is_identical(tmp_path, args, capsys):
+    """The run as a user starts it (a process of its own); its replay and the run with
+    --params taking its JSON through the command line's main in this process (a replay
+    in a fresh process from another directory: tests/test_trust.py)."""
+    from neuroelbow.cli import main
+
     (tmp_path / "p.toml").write_text("[muscle]\ntau_act_s = 0.07\n[pool]\nisi_cv = 0.15\n")
     p = cli(*args, "--params", "p.toml", "--json", "run.json", cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     d = json.loads((tmp_path / "run.json").read_text())
     assert d["params"]["muscle"]["tau_act_s"] == 0.07 and d["params"]["pool"]["isi_cv"] == 0.15
     assert isinstance(d["seed"], int) and d["version"]
-    r = cli("replay", "run.json", "--json", "again.json", cwd=tmp_path)
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert "identical" in r.stdout
+    capsys.readouterr()
+    assert main(["replay", str(tmp_path / "run.json"), "--json", str(tmp_path / "again.json")]) == 0
+    assert "identical" in capsys.readouterr().out
     a = json.loads((tmp_path / "run.json").read_text())
     b = json.loads((tmp_path / "again.json").read_text())
     a.pop("wall_time_s"), b.pop("wall_time_s")
     assert a == b
     # --params taking the result JSON applies the same parameters
-    q = cli(*args, "--params", "run.json", "--json", "third.json", cwd=tmp_path)
-    assert q.returncode == 0, q.stderr
+    assert main([*args, "--params", str(tmp_path / "run.json"), "--json", str(tmp_path / "third.json")]) == 0
     c = json.loads((tmp_path / "third.json").read_text())
     c.pop("wall_time_s")
     assert c["params"] == a["params"] and c.get("results", c.get("levels")) == a.get("results", a.get("levels"))
 
 
-@pytest.mark.slow
-def test_replay_detects_a_changed_number(tmp_path):
-    p = cli("flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "1", "--json", "run.json", cwd=tmp_path)
-    assert p.returncode == 0, p.stderr
+def test_replay_detects_a_changed_number(tmp_path, capsys):
+    """In this process (the command line's main): the run, a number changed by 1e-9 in
+    its JSON, and the replay that must say so."""
+    from neuroelbow.cli import main
+
+    run = str(tmp_path / "run.json")
+    assert main(["flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "1", "--json", run]) == 0
     d = json.loads((tmp_path / "run.json").read_text())
     d["results"]["cv_speed_pct"]["mean"] += 1e-9
     (tmp_path / "run.json").write_text(json.dumps(d))
-    r = cli("replay", "run.json", cwd=tmp_path)
-    assert r.returncode == 1 and "DIFFERS" in r.stdout and "cv_speed_pct" in r.stdout
+    capsys.readouterr()
+    assert main(["replay", run]) == 1
+    out = capsys.readouterr().out
+    assert "DIFFERS" in out and "cv_speed_pct" in out
 
 
 @pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
