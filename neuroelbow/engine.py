@@ -286,7 +286,9 @@ def run(params: ModelParams, plant: Plant, keys: np.ndarray, nsteps: int, *,
                     det_s=np.zeros((ndet, 2, U), np.uint8),
                     buf_angle=np.full((T, ndelay), theta0), buf_speed=np.zeros((T, ndelay)))
     if count_window is not None:
-        win_k = np.ascontiguousarray(np.broadcast_to(np.asarray(count_window, dtype=np.int64), (T, 2)))
+        # a writable copy always: a (T, 2) window broadcast is a read-only view, which numba
+        # types apart, so the loop would be compiled a second time for it (a study's chunks)
+        win_k = np.array(np.broadcast_to(np.asarray(count_window, dtype=np.int64), (T, 2)), order="C")
         out = out._replace(win_k=win_k, win_n=np.zeros((T, keys.shape[1], U), dtype=np.int32))
     acc = None
     if emg is not None:

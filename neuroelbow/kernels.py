@@ -75,7 +75,7 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 SOURCES_SHA256 = {
     "jit.py": "c7b82eb62615b7bf1612c2b1085e638251f426c2a1af63b6d3c283c84712f668",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
-    "muscle_kernels.py": "32542bf37d01b56d33fc04112c989e944fc88b4de6abd7c4782e97874d97c471",
+    "muscle_kernels.py": "25f16c3e42923bde602d55abd55387248bb24013c477cf4e9cd7a70ef82ab8e4",
     "control_kernels.py": "0a68498aa1c48e9021d53930080774e5911a3c2dc205fce3aa5362bac228b8a8",
 }
 

@@ -464,7 +464,7 @@ def step_muscles(t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn, c,
     st = UnitState(g, l, n, tn, c, out_f, out_q, out_s, np.zeros(g.shape), np.zeros((0, e.shape[1], 2)),
                    np.zeros((0, 0, 0)))
     for i in prange(e.shape[0]):
-        muscles_step_trial(i, t, dt, e[i], lmtc[i], np.zeros(e.shape[1]), mus, st, force[i])
+        muscles_step_trial(np.int64(i), t, dt, e[i], lmtc[i], np.zeros(e.shape[1]), mus, st, force[i])
 
 
 @pjit
@@ -484,7 +484,7 @@ def run_muscles(nsteps, dt, e, lmtc, mus, st, force_hist):
                 ei[m] = e[i, m]
             if use_ci:
                 apply_common_input(i, k, ei, mus.keys, ci, mus.mp)
-            muscles_step_trial(i, k * dt, dt, ei, lmtc[i], vzero, mus, st, force)
+            muscles_step_trial(np.int64(i), k * dt, dt, ei, lmtc[i], vzero, mus, st, force)
             for m in range(e.shape[1]):
                 force_hist[i, m, k] = force[m]
 
@@ -496,7 +496,7 @@ def run_muscles_along(dt, e, lmtc, vmtc, mus, st, force):
     row k and writes the force at its start."""
     f = np.empty(e.shape[1])
     for k in range(e.shape[0]):
-        muscles_step_trial(0, k * dt, dt, e[k], lmtc[k], vmtc[k], mus, st, f)
+        muscles_step_trial(np.int64(0), k * dt, dt, e[k], lmtc[k], vmtc[k], mus, st, f)
         for m in range(e.shape[1]):
             force[k, m] = f[m]
 
@@ -526,6 +526,6 @@ def run_muscles_along_damping(dt, e, lmtc, vmtc, mus, st, force, damping):
                     _, num, den = force_velocity(mus.kse[m, u] * lse * lse / fq, q, force_length(lce, mp), lce, mp)
                     b += fq * den / num
             damping[k, m] = b
-        muscles_step_trial(0, k * dt, dt, e[k], lmtc[k], vmtc[k], mus, st, f)
+        muscles_step_trial(np.int64(0), k * dt, dt, e[k], lmtc[k], vmtc[k], mus, st, f)
         for m in range(e.shape[1]):
             force[k, m] = f[m]
