@@ -20,7 +20,6 @@ SLOW = [
     "test_examples.py::test_slow_flexion_question",
     "test_examples.py::test_feedforward_tracking",
     "test_examples.py::test_sweep_dataframe",
-    "test_trust3_dask.py::test_local_cluster_runs_with_8786_and_8787_taken",
     "test_trust3_dask.py::test_sigkill_of_view_web_takes_its_rerun_server_with_it",
     "test_errors.py::test_catalogue_shows_what_the_command_prints",
     "test_cli.py::test_flex_and_sweep_json_shape",

@@ -113,30 +113,38 @@ def hold(port):
     return None
 
 
-@pytest.mark.slow
-def test_local_cluster_runs_with_8786_and_8787_taken(tiny, tmp_path):
+def test_local_cluster_starts_with_8786_and_8787_taken(capfd):
     """dashboard_address=None made Dask's HTTP server bind 8787 (then 'Port 8787 is
     already in use' and another port, or a failed start): now every port is a free one
-    of 127.0.0.1 and there is no warning."""
+    of 127.0.0.1 and there is no warning.  The cluster that `study --scheduler local:1`
+    starts (cluster.start), in this process, and a task run on it; a whole study on a
+    local cluster, and its numbers: tests/test_study.py."""
+    from urllib.parse import urlparse
+
+    from neuroelbow import cluster as C
+
     held = [hold(8786), hold(8787)]
     try:
         for port in (8786, 8787):
             with socket.socket() as c:
                 c.settimeout(5)
                 assert c.connect_ex(("127.0.0.1", port)) == 0, f"port {port} is not busy"
-        out = tmp_path / "out"
-        # one worker: the ports are the scheduler's and its dashboard's, whatever the workers
-        p = subprocess.run([*CLI, "study", str(tiny), "--out", str(out), "--scheduler", "local:1"], env=ENV,
-                           capture_output=True, text=True, timeout=STUDY_TIMEOUT_S)
+        capfd.readouterr()
+        client, cluster, threads = C.start("local:1")
+        try:
+            addrs = [client.scheduler.address, *client.scheduler_info()["workers"]]
+            assert all(urlparse(a).hostname == "127.0.0.1" for a in addrs), addrs
+            assert not {urlparse(a).port for a in addrs} & {8786, 8787}, addrs
+            assert client.submit(sum, [1, 2]).result(timeout=STUDY_TIMEOUT_S) == 3
+        finally:
+            C.close(client, cluster)
     finally:
         for s in held:
             if s is not None:
                 s.close()
-    assert p.returncode == 0, p.stderr
+    err = capfd.readouterr().err
     for needle in ("already in use", "Warning", "Traceback", "Port"):
-        assert needle not in p.stderr, p.stderr
-    assert json.loads((out / "study.json").read_text())["status"] == "complete"
-    assert (out / "trials.parquet").is_file()
+        assert needle not in err, err
 
 
 def _heartbeat_filter_verdicts():
