@@ -1,4 +1,4 @@
-"""Issue 12: the common synaptic input, the Moritz 2005 ISI CV, the resting
+"""The common synaptic input, the Moritz 2005 ISI CV, the resting
 baseline, the segment CV, and the named parameter sets (docs/model.md#full-force-range)."""
 
 import math

@@ -20,7 +20,7 @@ SLOW = [
     "test_examples.py::test_slow_flexion_question",
     "test_examples.py::test_feedforward_tracking",
     "test_examples.py::test_sweep_dataframe",
-    "test_trust3_dask.py::test_sigkill_of_view_web_takes_its_rerun_server_with_it",
+    "test_dask_edges.py::test_sigkill_of_view_web_takes_its_rerun_server_with_it",
     "test_errors.py::test_catalogue_shows_what_the_command_prints",
     "test_cli.py::test_flex_and_sweep_json_shape",
     "test_cli.py::test_rrd_flags_write_verified_recordings",
@@ -34,7 +34,7 @@ SLOW = [
     "test_reproducibility.py::test_replay_from_own_json_is_identical[flex]",
     "test_movement.py::test_mechanisms_are_off_by_default_and_do_what_they_say",
     "test_readme_python.py::test_guide_python_blocks_run",
-    "test_trust3_study.py::test_interrupted_the_moment_the_recorded_chunks_part_appears",
+    "test_study_edges.py::test_interrupted_the_moment_the_recorded_chunks_part_appears",
     "test_feedforward.py::test_feedforward_alone_tracks_the_plan[2.0]",
     "test_passive.py::test_passive_set_flexion_at_2_deg_s_finishes_and_tracks",
 ]

@@ -1,4 +1,4 @@
-"""Numerical verification (issue 6): time-step convergence, the eccentric branch under
+"""Numerical verification: time-step convergence, the eccentric branch under
 fast lengthening, property-based checks, and the run-time guards."""
 
 import dataclasses

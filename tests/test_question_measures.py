@@ -1,4 +1,4 @@
-"""Issue 20, items 1 and 2: the measures a reviewer asks for (SD of speed, reversals,
+"""The measures a reviewer asks for (SD of speed, reversals,
 speed and acceleration spectra, active units, peaks of a target-free prominence) and
 the speed variance split around the ensemble mean.
 

@@ -1,4 +1,4 @@
-"""The feed-forward tracks at the default geometry too (issue 20 item 8; docs/model.md#cocontraction-schedule).
+"""The feed-forward tracks at the default geometry too (docs/model.md#cocontraction-schedule).
 
 Feedback off and no discharge noise (pool.isi_cv = 0): only the feed-forward moves the
 arm, and a noise-free trial is the same whatever its seed, so one trial each.  The

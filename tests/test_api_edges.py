@@ -1,4 +1,4 @@
-"""Issue 19, items 15, 17 and 19: the Python API takes what NumPy users pass and
+"""The Python API takes what NumPy users pass and
 refuses the rest in one line before anything is simulated; messages name the
 option the user gave, once, with compact numbers; `demo --out` follows the study's
 policy for a non-empty directory; no command writes through a symlink that leads
@@ -68,7 +68,7 @@ def refused(fn, match, exc=ParameterError) -> str:
     return msg
 
 
-# --- item 17: what NumPy users pass is accepted ----------------------------------------------
+# --- what NumPy users pass is accepted ----------------------------------------------
 def test_numpy_scalars_in_a_model_params_dict_are_plain_values():
     m = ne.Model({"pool": {"n_units": np.int64(30)}, "muscle": {"lam": np.int64(3), "tau_act_s": np.float64(0.05)},
                   "controller": {"feedback": np.bool_(False)}})
@@ -114,7 +114,7 @@ def test_the_largest_seed_is_accepted(model, no_sim):
         ne.isometric(model, excitation=[5], trials=1, seed=2 ** 63 - 1)
 
 
-# --- item 17: the rest is refused, in one line, before anything runs --------------------------
+# --- the rest is refused, in one line, before anything runs --------------------------
 @pytest.mark.parametrize("kw, match", [
     (dict(speeds="5,10"), "speeds_deg_s='5,10' must be a number or a list of numbers, not a string"),
     (dict(speeds="5"), "not a string"),
@@ -188,7 +188,7 @@ def test_to_json_refuses_an_empty_or_overlong_path(model, tmp_path):
     assert not list(tmp_path.iterdir())
 
 
-# --- item 15: messages ----------------------------------------------------------------------
+# --- messages ----------------------------------------------------------------------
 def test_replay_of_a_study_directory_points_at_the_study_replay(tmp_path):
     (tmp_path / "study.json").write_text("{}")
     msg = refused(lambda: ne.replay(tmp_path), r"is a study's directory; replay a study with "
@@ -264,7 +264,7 @@ def test_demo_names_its_files_once(tmp_path, capsys, no_sim):
     assert not no_sim
 
 
-# --- item 19: demo's non-empty --out, symlinks out of --out ----------------------------------
+# --- demo's non-empty --out, symlinks out of --out ----------------------------------
 def test_demo_refuses_a_non_empty_out_unless_told(tmp_path, capsys, no_sim):
     d = tmp_path / "mine"
     d.mkdir()

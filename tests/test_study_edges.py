@@ -1,4 +1,4 @@
-"""Issue 19, the study engine: a study never says "complete" without everything it
+"""The study engine: a study never says "complete" without everything it
 owes, a resume trusts nothing by name, resources are bounded before anything runs,
 and damaged files are one line naming the file.
 
