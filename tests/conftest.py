@@ -1,9 +1,17 @@
 import os
 import shutil
+import signal
 import tempfile
 from pathlib import Path
 
 os.environ.setdefault("RERUN_ANALYTICS", "false")
+
+# A shell without job control starts a background command with SIGINT ignored, and the
+# xdist workers and every process a test starts inherit that: the Ctrl-C tests then see
+# a command that never gets its Ctrl-C (`pytest &` in a script, some CI runners).  The
+# tests stand for a user at a terminal, so the session puts Python's own handler back.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 # The learned plans' disk store (neuroelbow.plan_store): one fresh, empty store per
 # test session, never the user's own.  The controller makes it (a run without xdist
