@@ -29,7 +29,7 @@ from .jit import ijit, jit
 # numba's cache checks only this file: the files whose values the compiled code below
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current)
 SOURCES_SHA256 = {
-    "jit.py": "c7b82eb62615b7bf1612c2b1085e638251f426c2a1af63b6d3c283c84712f668",
+    "jit.py": "e7c71e4a73d9195566f822ff200f9f04c55c4f7994dd7a73a1f1bf7379deef60",
 }
 
 # --- controller kinds: a ControlIn.kind; control_excitations has a branch for each -----

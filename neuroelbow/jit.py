@@ -1,10 +1,13 @@
 """The package's one JIT policy (jit, ijit, pjit) and numba's threading layer, chosen
-where the kernels first run (use_threading_layer; get_num_threads / set_num_threads)."""
+where the kernels first run (use_threading_layer; get_num_threads / set_num_threads);
+numba's CPU target loaded without its BLAS probe (load_target_without_blas_probe)."""
 
 from __future__ import annotations
 
 import functools
+import importlib.util
 import os
+import sys
 import threading
 
 import numba
@@ -54,6 +57,43 @@ def set_num_threads(n: int) -> None:
     """numba.set_num_threads, after choosing the threading layer (which starts numba's pool)."""
     use_threading_layer()
     numba.set_num_threads(n)
+
+
+def load_target_without_blas_probe() -> None:
+    """Import numba.np.arraymath, the module numba's CPU target loads the first time
+    any compiled function runs (compiled, or loaded from the cache), without the BLAS
+    probe it makes when imported: that probe imports scipy.linalg, 0.3-0.7 s of every
+    new process's start (measured with cProfile: ~25 % of a warm `neuroelbow
+    isometric`), only to learn that SciPy is installed.  It is a dependency of this
+    package, so the answer (numba.np.arraymath._HAVE_BLAS) is set to whether SciPy can
+    be found, which is what the probe finds; the probe itself still runs where numba
+    compiles a BLAS call (numba.np.linalg calls ensure_blas there), and no kernel here
+    makes one.  Nothing happens if numba's target already loaded, or if numba's
+    modules are not laid out as this expects (another numba version): then numba
+    probes as usual.  Called once, below, when the kernels' modules import this one."""
+    if "numba.np.arraymath" in sys.modules:
+        return
+    try:
+        import numba.np.linalg as linalg
+    except ImportError:
+        return
+    probe = getattr(linalg, "ensure_blas", None)
+    if probe is None:
+        return
+    linalg.ensure_blas = lambda: None
+    try:
+        import numba.np.arraymath as arraymath
+    except ImportError:
+        return
+    finally:
+        linalg.ensure_blas = probe
+    if getattr(arraymath, "ensure_blas", None) is not None:
+        arraymath.ensure_blas = probe
+    if hasattr(arraymath, "_HAVE_BLAS"):
+        arraymath._HAVE_BLAS = importlib.util.find_spec("scipy") is not None
+
+
+load_target_without_blas_probe()
 
 
 # One JIT policy for the package (numba-stats' habit): cached to disk so a second

@@ -73,10 +73,10 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
-    "jit.py": "c7b82eb62615b7bf1612c2b1085e638251f426c2a1af63b6d3c283c84712f668",
+    "jit.py": "e7c71e4a73d9195566f822ff200f9f04c55c4f7994dd7a73a1f1bf7379deef60",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
-    "muscle_kernels.py": "25f16c3e42923bde602d55abd55387248bb24013c477cf4e9cd7a70ef82ab8e4",
-    "control_kernels.py": "0a68498aa1c48e9021d53930080774e5911a3c2dc205fce3aa5362bac228b8a8",
+    "muscle_kernels.py": "7f46b050d0ad4b3c83b7c5d7e6b54b6b3cd6d7079db8397cbac5d2170ed25b92",
+    "control_kernels.py": "deb2cd69e71820dcd8633c230b4b3c930264a284933647be001e2cd51ec678bd",
 }
 
 

@@ -8,7 +8,10 @@
   numba nor MuJoCo (seconds), which only the runs need.  (`params --params X` builds
   the model, whose plant checks the set's plant parameters against the MJCF: MuJoCo.)
 * `neuroelbow isometric` runs the kernels: it loads numba and MuJoCo, and still none
-  of the libraries above (spectra, tables, clusters, recordings, plots).
+  of the libraries above (spectra, tables, clusters, recordings, plots), nor the
+  SciPy linear algebra numba's target would import to probe for BLAS
+  (neuroelbow.jit.load_target_without_blas_probe); numba still knows BLAS is there,
+  and compiles a call that needs it.
 
 Speed is measured by `neuroelbow bench --startup`, not asserted here.  Each check runs
 in a fresh interpreter (an import happens once per process)."""
@@ -60,8 +63,27 @@ def test_params_loads_neither_numba_nor_mujoco(tmp_path, argv):
 
 def test_an_isometric_run_loads_only_the_kernels(tmp_path):
     rc, loaded = loaded_by(["isometric", "--excitation", "20", "--trials", "2", "--duration", "0.05",
-                            "--discard", "0"], cwd=tmp_path)
+                            "--discard", "0"], watched=TABLES_AND_VIEWERS + KERNELS + ("scipy.linalg",), cwd=tmp_path)
     assert (rc, loaded) == (0, sorted(KERNELS))
+
+
+def test_numba_without_its_blas_probe_still_compiles_blas_calls():
+    """The probe's answer is the one numba's own probe gives with SciPy installed, the
+    probe itself is back in place, and a function needing BLAS (np.dot of two vectors)
+    compiles and is right (this process imported the kernels: conftest)."""
+    import numba
+    import numba.np.arraymath as arraymath
+    import numba.np.linalg as linalg
+    import numpy as np
+
+    assert arraymath._HAVE_BLAS is True and arraymath.ensure_blas is linalg.ensure_blas
+
+    @numba.njit(cache=False)
+    def dot(a, b):
+        return np.dot(a, b)
+
+    a, b = np.arange(5.0), np.arange(5.0) + 1.0
+    assert dot(a, b) == float(a @ b) == 40.0
 
 
 def test_an_error_of_the_kernels_is_one_line_without_importing_them_first(tmp_path):
