@@ -356,16 +356,35 @@ def static_force(excitation, lmtc, params: ModelParams, constants: MuscleConstan
     e, lm = np.broadcast_arrays(np.asarray(excitation, float), np.asarray(lmtc, float))
     rte, fmax, kse, mp = constants if constants is not None else muscle_constants(params, None, 1)
     rte, fmax, kse = rte[0], fmax[0], kse[0]
-    fr = firing_rate(e[..., None], rte, params.pool)
-    gamma = params.muscle.c_mol_l * 0.5 * fr / params.pool.max_rate_pps
-    shape = gamma.shape
-    lmf = np.broadcast_to(lm[..., None], shape).ravel().copy()
-    fm = np.broadcast_to(fmax, shape).ravel().copy()
-    ks = np.broadcast_to(kse, shape).ravel().copy()
-    lce = np.empty(lmf.size)
-    equilibrium_lce(lmf, gamma.ravel().copy(), fm, ks, mp, lce)
-    lse = np.maximum(lmf - lce - params.muscle.lse_slack_m, 0.0)
-    return (ks * lse * lse).reshape(shape).sum(axis=-1)
+    nu = rte.size
+    # each distinct (length, unit, Ca2+) is solved once: a unit below its threshold, or at
+    # its maximum rate, has one Ca2+ at every excitation, so over the inverse table's grid
+    # ~4x fewer bisections; every element gets the root of exactly its own inputs
+    evals, ecode = np.unique(e.ravel(), return_inverse=True)
+    lvals, lcode = np.unique(lm.ravel(), return_inverse=True)
+    fr = firing_rate(evals[:, None], rte, params.pool)
+    gtab = params.muscle.c_mol_l * 0.5 * fr / params.pool.max_rate_pps  # (excitations, units)
+    gcode = np.empty(gtab.shape, np.int64)
+    for u in range(nu):
+        gcode[:, u] = np.unique(gtab[:, u], return_inverse=True)[1]
+    key = ((lcode[:, None] * nu + np.arange(nu)) * evals.size + gcode[ecode]).ravel()
+    span = lvals.size * nu * evals.size
+    if span <= 4 * key.size:  # a dense table of the keys: no sort
+        seen = np.zeros(span, bool)
+        seen[key] = True
+        inv = (np.cumsum(seen) - 1)[key]
+    else:
+        inv = np.unique(key, return_inverse=True)[1].ravel()
+    pick = np.empty(int(inv.max()) + 1 if inv.size else 0, np.int64)
+    pick[inv] = np.arange(inv.size)  # any element of a key: they share its inputs
+    point, unit = np.divmod(pick, nu)
+    root = np.empty(pick.size)
+    equilibrium_lce(lm.ravel()[point].copy(), gtab[ecode[point], unit].copy(), fmax[unit].copy(),
+                    kse[unit].copy(), mp, root)
+    shape = e.shape + (nu,)
+    lce = root[inv].reshape(shape)
+    lse = np.maximum(lm[..., None] - lce - params.muscle.lse_slack_m, 0.0)
+    return (kse * lse * lse).sum(axis=-1)
 
 
 @pjit

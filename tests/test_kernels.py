@@ -167,6 +167,33 @@ def test_twin_force_velocity_matches_kernel(params):
         assert np.max(np.abs(s_n - kv[:, 1] / kv[:, 2]) / tol_s) > 1e4
 
 
+@pytest.mark.parametrize("where", ["grid", "scattered"])
+def test_static_force_solves_each_element_as_its_own_equilibrium(params, where):
+    """static_force solves each distinct (length, unit, Ca2+) once; the result is bit
+    for bit the sum of every element's own equilibrium (equilibrium_lce on each
+    element, unit by unit): over a grid like the inverse table's (sub-threshold and
+    saturated units repeat) and over scattered points with repeated lengths."""
+    from neuroelbow.pool import firing_rate
+
+    rng = np.random.default_rng(7)
+    if where == "grid":
+        e, lm = np.linspace(0.0, 100.0, 57)[None, :], np.linspace(0.300, 0.330, 6)[:, None]
+    else:
+        e = np.concatenate([rng.uniform(0.0, 100.0, 30), [0.0, 0.0, 100.0, 100.0, 3.0]])
+        lm = rng.choice([0.305, 0.312, 0.318], e.size)
+    rte, fmax, kse, mp = K.muscle_constants(params, None, 1)
+    eb, lb = np.broadcast_arrays(e, lm)
+    g = params.muscle.c_mol_l * 0.5 * firing_rate(eb[..., None], rte[0], params.pool) / params.pool.max_rate_pps
+    lmf = np.broadcast_to(lb[..., None], g.shape).ravel().copy()
+    lce = np.empty(lmf.size)
+    K.equilibrium_lce(lmf, g.ravel().copy(), np.broadcast_to(fmax[0], g.shape).ravel().copy(),
+                      np.broadcast_to(kse[0], g.shape).ravel().copy(), mp, lce)
+    lse = np.maximum(lmf - lce - params.muscle.lse_slack_m, 0.0).reshape(g.shape)
+    each = (kse[0] * lse * lse).sum(axis=-1)
+    got = K.static_force(e, lm, params)
+    assert got.shape == each.shape and got.tobytes() == each.tobytes()
+
+
 def test_static_equilibrium_without_noise(params):
     """Constant stimulation (ISI CV 0: every ISI = 1/FR, nFR constant), started far
     from equilibrium (at rest, E = 0): the unit settles at F = q Fmax F_isom and its
