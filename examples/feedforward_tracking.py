@@ -6,7 +6,7 @@ arm.  For each field and speed, one trial of 50 -> 120 deg (--start, --amplitude
 the final angle against the plan's end.  Writes tracking.json and tracking.md to --out.
 
     python examples/feedforward_tracking.py --out tracking             # ~3 min on 2 cores
-    python examples/feedforward_tracking.py --quick --out t             # a smoke test
+    python examples/feedforward_tracking.py --quick --out t             # a smoke test (10 deg/s, 40 deg)
     python examples/feedforward_tracking.py --speeds 2 --span 0 --out fixed       # a fixed co-contraction
     python examples/feedforward_tracking.py --speeds 2 --span 0 --n-units 240 --out t240   # finer recruitment steps
     python examples/feedforward_tracking.py --start 40 --amplitude 40 --speeds 2,5,10 --out tdef  # the default plan
@@ -22,7 +22,7 @@ import neuroelbow as ne
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, required=True, help="directory for tracking.json and tracking.md")
-    ap.add_argument("--quick", action="store_true", help="one speed, two levels (a smoke test)")
+    ap.add_argument("--quick", action="store_true", help="one speed, two levels, 40 deg (a smoke test)")
     ap.add_argument("--feedforward", choices=("dynamic", "static"), default="dynamic")
     ap.add_argument("--speeds", default="2,5,10,20", help="target speeds in deg/s (default 2,5,10,20)")
     ap.add_argument("--start", type=float, default=50.0, help="start angle in deg (default 50)")
@@ -35,6 +35,8 @@ def main():
     a.out.mkdir(parents=True, exist_ok=True)
     speeds = tuple(float(x) for x in a.speeds.split(","))
     speeds, levels = ((10.0,), (0.0, 4.0)) if a.quick else (speeds, (0.0, 1.0, 2.0, 4.0, 8.0))
+    if a.quick:
+        a.amplitude = min(a.amplitude, 40.0)  # 4 s at 10 deg/s: the 3 s window and the ramps
     controller = {"feedback": False, "feedforward": a.feedforward}
     if a.span is not None:
         controller["cocontraction_span_pct"] = a.span

@@ -69,12 +69,17 @@ def test_replay_detects_a_changed_number(tmp_path, capsys):
 def test_interrupted_sweep_keeps_finished_conditions(tmp_path, sig, status):
     """Ctrl-C and SIGTERM (a batch scheduler, `docker stop`) alike: the finished
     conditions are written marked partial, the recorded condition's .rrd is complete,
-    no temporary file is left, and the exit status says which signal."""
+    no temporary file is left, and the exit status says which signal.  The static
+    feed-forward: a sweep learns its plans together before its first condition, so the
+    dynamic one would only add its learning (~11 s) before the signal.  The 7
+    conditions after the first are the signal's margin: 8 trials each make it ~1.8 s
+    (measured; ~1.5 s with the dynamic feed-forward and 2 trials, as it was)."""
     env = dict(os.environ, RERUN_ANALYTICS="false")
+    (tmp_path / "static.toml").write_text('[controller]\nfeedforward = "static"\n')
     proc = subprocess.Popen([sys.executable, "-m", "neuroelbow.cli", "sweep", "--speeds", "10",
-                             "--resistances", "0,0.5,1,2,4,8,16,32", "--amplitude", "20", "--window", "1", "--trials", "2",
-                             "--json", "s.json", "--rrd", "s.rrd"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                             "--resistances", "0,0.5,1,2,4,8,16,32", "--amplitude", "20", "--window", "1", "--trials", "8",
+                             "--params", "static.toml", "--json", "s.json", "--rrd", "s.rrd"], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300
     while time.time() < deadline:  # wait for the first finished condition
         line = proc.stderr.readline()

@@ -246,21 +246,27 @@ def test_draw_kinds_use_disjoint_index_ranges():
 
 # --- 16: the MJCF's content -----------------------------------------------------------------------
 @pytest.mark.slow
-def test_json_records_the_mjcf_and_replays_from_anywhere(tmp_path, model):
+def test_json_records_the_mjcf_and_replays_from_anywhere(tmp_path, model, monkeypatch, capsys):
+    """The run and the replay beside a changed arm.xml through the command line's main
+    in this process (in its directory); the replay from another directory, where
+    arm.xml is not, in a fresh process."""
+    from neuroelbow.cli import main
+
     a, b = tmp_path / "a", tmp_path / "b"
     a.mkdir(), b.mkdir()
     shutil.copy(default_mjcf_path(), a / "arm.xml")
-    p = cli("flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "1", "--mjcf", "arm.xml", "--json", "r.json",
-            cwd=a)
-    assert p.returncode == 0, p.stderr
+    monkeypatch.chdir(a)
+    assert main(["flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "1", "--mjcf", "arm.xml",
+                 "--json", "r.json"]) == 0
     d = json.loads((a / "r.json").read_text())
     assert d["mjcf"]["path"] == "arm.xml" and d["mjcf"]["xml"] == default_mjcf_path().read_text()
     r = cli("replay", str(a / "r.json"), cwd=b)  # arm.xml is not there
     assert r.returncode == 0 and "identical" in r.stdout, r.stdout + r.stderr
     assert "is not here; replaying with its recorded content" in r.stderr
     (a / "arm.xml").write_text((a / "arm.xml").read_text().replace('damping="0.1"', 'damping="0.2"'))
-    r = cli("replay", "r.json", cwd=a)
-    assert r.returncode == 0 and "has changed since the run" in r.stderr, r.stdout + r.stderr
+    capsys.readouterr()
+    assert main(["replay", "r.json"]) == 0
+    assert "has changed since the run" in capsys.readouterr().err
 
 
 # --- 17: one source of truth ----------------------------------------------------------------------
