@@ -417,22 +417,17 @@ def test_open_recording_runs_the_shipped_viewer(iso_rrd, monkeypatch):
 
 # --- cost -----------------------------------------------------------------------------------------
 
-def test_logging_cost_vs_simulation_20s_flexion(model, params, plant, tmp_path, capsys):
-    """Measured and printed, not asserted: logging a 20 s flexion at full detail vs
-    simulating it (one trial, this machine)."""
-    kw = dict(field=ne.Field("load", 1.0), trials=1, seed=0, detail_trial=0)
-    ne.flexion(model, speed_deg_s=10, amplitude_deg=20, window_s=1.0, **kw)  # warm (JIT, caches)
-    t0 = time.perf_counter()
-    fx = ne.flexion(model, start_deg=30, amplitude_deg=90, speed_deg_s=90 / 17.5, **kw)  # 20.0 s
-    sim = time.perf_counter() - t0
-    plan, r, res = fx.plan, fx.results, fx.raw
+def test_a_20s_flexion_at_full_detail_records_and_verifies(model, plant, tmp_path):
+    """A 20 s flexion (20 000 steps, 2 x 60 units) written at full detail is a recording
+    rerun verifies.  Its cost against the simulation's is `neuroelbow bench` item (g),
+    measured, not asserted here.  The static feed-forward: the recording's size and
+    layout do not depend on the plan, whose learning would be most of this test's time."""
+    static = model.replace(controller={"feedforward": "static"})
+    fx = ne.flexion(static, start_deg=30, amplitude_deg=90, speed_deg_s=90 / 17.5, field=ne.Field("load", 1.0),
+                    trials=1, seed=0, detail_trial=0)  # 20.0 s
+    assert fx.raw.hist.shape[2] == 20_001  # the steps and the start
     path = tmp_path / "flex20.rrd"
-    t0 = time.perf_counter()
-    record.write_recording(path, scenario="flex", res=res, trial=0, plant=plant,
-                           mvc_force_n=inverse_table(params, plant)[2], info={"results": r}, plan=plan)
-    log = time.perf_counter() - t0
-    with capsys.disabled():
-        print(f"\n[viz timing] 20 s flexion ({res.hist.shape[2]} steps, 1 trial, 2 x 60 units): simulate "
-              f"{sim:.2f} s, write .rrd at full detail {log:.2f} s ({path.stat().st_size / 1e6:.1f} MB), "
-              f"logging / simulation = {log / sim:.2f}")
+    record.write_recording(path, scenario="flex", res=fx.raw, trial=0, plant=plant,
+                           mvc_force_n=inverse_table(static.params, plant)[2], info={"results": fx.results},
+                           plan=fx.plan)
     assert verify(path)[0] == 0
