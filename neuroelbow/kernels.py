@@ -322,16 +322,9 @@ def _equilibrium_residual(lce, lmtc, gamma, fmax, kse, mp):
     return fse - active_state(gamma, lce, mp) * fmax * force_length(lce, mp)
 
 
-@pjit
-def equilibrium_lce(lmtc, gamma, fmax, kse, mp, out):
-    """CE length (m) at which a unit with Ca2+ concentration gamma is in static
-    equilibrium (F_se = q Fmax F_isom, so dlce/dt = 0), by bisection to machine
-    precision.  All arguments flat arrays of one length (fmax, kse per unit).
-
-    The residual F_se - q Fmax F_isom is negative at lce = l_mtc - lse_slack (slack
-    tendon) and positive where the tendon is stretched by more than Fmax can hold,
-    so a root lies between."""
-    for i in prange(lmtc.shape[0]):
+@jit
+def _equilibrium_lce_block(i0, i1, lmtc, gamma, fmax, kse, mp, out):
+    for i in range(i0, i1):
         hi = lmtc[i] - mp[P_SLACK]
         lo = hi - 2.0 * math.sqrt(fmax[i] / kse[i]) - 1e-9
         for _ in range(200):
@@ -343,6 +336,19 @@ def equilibrium_lce(lmtc, gamma, fmax, kse, mp, out):
             else:
                 hi = mid
         out[i] = 0.5 * (lo + hi)
+
+
+def equilibrium_lce(lmtc, gamma, fmax, kse, mp, out):
+    """CE length (m) at which a unit with Ca2+ concentration gamma is in static
+    equilibrium (F_se = q Fmax F_isom, so dlce/dt = 0), by bisection to machine
+    precision, into out.  All arguments flat arrays of one length (fmax, kse per unit).
+
+    The residual F_se - q Fmax F_isom is negative at lce = l_mtc - lse_slack (slack
+    tendon) and positive where the tendon is stretched by more than Fmax can hold,
+    so a root lies between.  The elements run as blocks, one per thread (run_blocks:
+    a serial compiled loop, which compiles in a fifth of a numba parallel loop's time;
+    each element's root is its own, whatever the blocks)."""
+    run_blocks(lambda i0, i1: _equilibrium_lce_block(i0, i1, lmtc, gamma, fmax, kse, mp, out), lmtc.shape[0])
 
 
 def static_force(excitation, lmtc, params: ModelParams, constants: MuscleConstants | None = None) -> np.ndarray:
@@ -387,10 +393,11 @@ def static_force(excitation, lmtc, params: ModelParams, constants: MuscleConstan
     return (kse * lse * lse).sum(axis=-1)
 
 
-@pjit
+@jit
 def first_uniforms(keys, out):
-    """Phase draw 0 of each stream (flat uint64 keys): the first-discharge phases."""
-    for i in prange(keys.shape[0]):
+    """Phase draw 0 of each stream (flat uint64 keys): the first-discharge phases (a
+    hash each: serial, microseconds for a run's streams)."""
+    for i in range(keys.shape[0]):
         out[i] = phase_uniform(keys[i], np.uint64(0))
 
 
