@@ -47,7 +47,7 @@ def test_study_calls_share_a_build_only_when_asked(no_plan_store, monkeypatch):
     learned = []
     orig = feedforward.learn_plan
     monkeypatch.setattr(feedforward, "learn_plan", lambda *a: learned.append(1) or orig(*a))
-    st = S.validate_study({"scenario": "flex", "trials": 1, "seed": 0, "amplitude_deg": 70,
+    st = S.validate_study({"scenario": "flex", "trials": 1, "seed": 0, "amplitude_deg": 30, "window_s": 1.0,
                            "factors": {"speed_deg_s": [20.0]},
                            "param_sets": {"quick": {"controller": {"cocontraction_span_pct": 0.0}}}})
     S.run_study(st)
