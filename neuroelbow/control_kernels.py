@@ -29,7 +29,7 @@ from .jit import ijit, jit
 # numba's cache checks only this file: the files whose values the compiled code below
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current)
 SOURCES_SHA256 = {
-    "jit.py": "e7c71e4a73d9195566f822ff200f9f04c55c4f7994dd7a73a1f1bf7379deef60",
+    "jit.py": "2496a83a63c81f4031fd0b6f160a8efb02c70c064a51abb4604d37540c42a438",
 }
 
 # --- controller kinds: a ControlIn.kind; control_excitations has a branch for each -----

@@ -1,6 +1,7 @@
 """The package's one JIT policy (jit, ijit, pjit) and numba's threading layer, chosen
-where the kernels first run (use_threading_layer; get_num_threads / set_num_threads);
-numba's CPU target loaded without its BLAS probe (load_target_without_blas_probe)."""
+where the kernels first run (use_threading_layer; get_num_threads / set_num_threads),
+where numba's CPU target is also loaded without its BLAS probe
+(load_target_without_blas_probe)."""
 
 from __future__ import annotations
 
@@ -36,7 +37,8 @@ def use_threading_layer() -> None:
     environment variable NUMBA_THREADING_LAYER, or numba.config.THREADING_LAYER set
     to anything but "default"); once per process, before numba's pool starts.  If
     numba's pool already started (a parallel numba function of the user's ran first),
-    the layer it started with stays: numba cannot change it."""
+    the layer it started with stays: numba cannot change it.  Also loads numba's CPU
+    target without its BLAS probe (load_target_without_blas_probe)."""
     global _LAYER_CHOSEN
     if _LAYER_CHOSEN:
         return
@@ -44,6 +46,7 @@ def use_threading_layer() -> None:
         if not _LAYER_CHOSEN:
             if "NUMBA_THREADING_LAYER" not in os.environ and numba.config.THREADING_LAYER == "default":
                 numba.config.THREADING_LAYER = "forksafe"
+            load_target_without_blas_probe()
             _LAYER_CHOSEN = True
 
 
@@ -70,7 +73,8 @@ def load_target_without_blas_probe() -> None:
     compiles a BLAS call (numba.np.linalg calls ensure_blas there), and no kernel here
     makes one.  Nothing happens if numba's target already loaded, or if numba's
     modules are not laid out as this expects (another numba version): then numba
-    probes as usual.  Called once, below, when the kernels' modules import this one."""
+    probes as usual.  Called where the kernels first run (use_threading_layer), not at
+    import; a kernel run before that gets numba's probe, as without this."""
     if "numba.np.arraymath" in sys.modules:
         return
     try:
@@ -92,8 +96,6 @@ def load_target_without_blas_probe() -> None:
     if hasattr(arraymath, "_HAVE_BLAS"):
         arraymath._HAVE_BLAS = importlib.util.find_spec("scipy") is not None
 
-
-load_target_without_blas_probe()
 
 
 # One JIT policy for the package (numba-stats' habit): cached to disk so a second

@@ -73,10 +73,10 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
-    "jit.py": "e7c71e4a73d9195566f822ff200f9f04c55c4f7994dd7a73a1f1bf7379deef60",
+    "jit.py": "2496a83a63c81f4031fd0b6f160a8efb02c70c064a51abb4604d37540c42a438",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
-    "muscle_kernels.py": "7f46b050d0ad4b3c83b7c5d7e6b54b6b3cd6d7079db8397cbac5d2170ed25b92",
-    "control_kernels.py": "deb2cd69e71820dcd8633c230b4b3c930264a284933647be001e2cd51ec678bd",
+    "muscle_kernels.py": "763aa21fa05520e3c4c02ba7a095ccb29ee126a860a4e119b04cd8af9d09dd94",
+    "control_kernels.py": "af8ba85b6625517ca5b449e8fde666a265303414b019f3eb4cb070409dbe1eff",
 }
 
 

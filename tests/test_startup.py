@@ -70,7 +70,11 @@ def test_an_isometric_run_loads_only_the_kernels(tmp_path):
 def test_numba_without_its_blas_probe_still_compiles_blas_calls():
     """The probe's answer is the one numba's own probe gives with SciPy installed, the
     probe itself is back in place, and a function needing BLAS (np.dot of two vectors)
-    compiles and is right (this process imported the kernels: conftest)."""
+    compiles and is right.  (The same holds if numba's target loaded with its probe in
+    this process, before the package's kernels first ran.)"""
+    from neuroelbow import jit
+
+    jit.use_threading_layer()
     import numba
     import numba.np.arraymath as arraymath
     import numba.np.linalg as linalg
