@@ -104,11 +104,13 @@ FLEX_KEYS = {"cv_speed_pct", "mean_speed_deg_s", "speed_peaks_per_s", "sparc", "
 
 
 @pytest.mark.slow
-def test_flex_and_sweep_json_shape(tmp_path):
+def test_flex_and_sweep_json_shape(tmp_path, monkeypatch, capsys):
+    """Through the command line's main in this process (the JSON is what is checked;
+    the commands as processes of their own: test_isometric_json_shape, tests/test_trust.py)."""
     q = quick_params(tmp_path)
-    p = run_cli("flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "2", "--json", "f.json", *q,
-                cwd=tmp_path)
-    assert p.returncode == 0, p.stderr
+    code, err = main_in(tmp_path, ["flex", "--speed", "10", "--amplitude", "20", "--window", "1", "--trials", "2",
+                                   "--json", "f.json", *q], monkeypatch, capsys)
+    assert code == 0, err
     d = json.loads((tmp_path / "f.json").read_text())
     assert d["scenario"] == "flex" and d["trials"] == 2 and d["speed_deg_s"] == 10.0
     for k in ("seed", "amplitude_deg", "resistance_nm", "field", "feedback", "per_trial"):
@@ -133,10 +135,10 @@ def test_flex_and_sweep_json_shape(tmp_path):
         mvc = float(static_force(100.0, 0.312, ModelParams()))
         assert t["mean_flexor_mvc_pct"] == pytest.approx(100 * t["mean_flexor_force_n"] / mvc, rel=1e-12)
         assert 0.5 * 10 < t["mean_speed_deg_s"] < 1.5 * 10
-    p = run_cli("sweep", "--speeds", "10", "--resistances", "0,1", "--amplitude", "20", "--window", "1", "--trials", "2",
-                "--json", "s.json", "--plot", "s.png", *q, cwd=tmp_path)
-    assert p.returncode == 0, p.stderr
-    assert "left" in p.stderr  # progress with time left
+    code, err = main_in(tmp_path, ["sweep", "--speeds", "10", "--resistances", "0,1", "--amplitude", "20", "--window",
+                                   "1", "--trials", "2", "--json", "s.json", "--plot", "s.png", *q], monkeypatch, capsys)
+    assert code == 0, err
+    assert "left" in err  # progress with time left
     d = json.loads((tmp_path / "s.json").read_text())
     assert d["scenario"] == "sweep" and len(d["conditions"]) == 2
     for c in d["conditions"]:
