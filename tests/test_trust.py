@@ -189,17 +189,23 @@ def test_sd_across_one_trial_is_null(model):
 
 
 # --- 13: replay -----------------------------------------------------------------------------------
-def test_replay_partial_sweep_and_version_note(tmp_path, model):
+def test_replay_partial_sweep_and_version_note(tmp_path, model, monkeypatch, capsys):
+    """The replay through the command line's main in this process (a replay in a fresh
+    process: test_json_records_the_mjcf_and_replays_from_anywhere)."""
+    from neuroelbow.cli import main
+
     sw = ne.sweep(model, speeds=[10.0, 20.0], resistances=[0.5], amplitude_deg=30, trials=1, seed=3, window_s=1.0)
     d = json.loads(json.dumps(sw.run))
     d["partial"] = True  # as an interrupted sweep writes it: the finished conditions only
     d["conditions"] = d["conditions"][:1]
     d["version"] = "0.0.1"
     (tmp_path / "p.json").write_text(json.dumps(d))
-    r = cli("replay", "p.json", "--json", "again.json", cwd=tmp_path)
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert "identical" in r.stdout
-    assert "written by neuroelbow 0.0.1" in r.stderr and "partial sweep: replayed its 1 finished" in r.stderr
+    monkeypatch.chdir(tmp_path)
+    capsys.readouterr()
+    assert main(["replay", "p.json", "--json", "again.json"]) == 0
+    r = capsys.readouterr()
+    assert "identical" in r.out
+    assert "written by neuroelbow 0.0.1" in r.err and "partial sweep: replayed its 1 finished" in r.err
     again = json.loads((tmp_path / "again.json").read_text())
     assert len(again["conditions"]) == 1 and again["conditions"][0] == d["conditions"][0]
 
