@@ -29,7 +29,7 @@ from .jit import ijit, jit
 # numba's cache checks only this file: the files whose values the compiled code below
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current)
 SOURCES_SHA256 = {
-    "jit.py": "2496a83a63c81f4031fd0b6f160a8efb02c70c064a51abb4604d37540c42a438",
+    "jit.py": "db7f08f686936d6f0caf1b07103236175437f5c91a04f8728641651e5d6cb826",
 }
 
 # --- controller kinds: a ControlIn.kind; control_excitations has a branch for each -----

@@ -97,7 +97,6 @@ def load_target_without_blas_probe() -> None:
         arraymath._HAVE_BLAS = importlib.util.find_spec("scipy") is not None
 
 
-
 # One JIT policy for the package (numba-stats' habit): cached to disk so a second
 # process does not recompile, numpy error model (division by zero gives inf/nan
 # like NumPy rather than raising), and no GIL so MuJoCo threads may run alongside.

@@ -73,10 +73,10 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
-    "jit.py": "2496a83a63c81f4031fd0b6f160a8efb02c70c064a51abb4604d37540c42a438",
+    "jit.py": "db7f08f686936d6f0caf1b07103236175437f5c91a04f8728641651e5d6cb826",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
-    "muscle_kernels.py": "763aa21fa05520e3c4c02ba7a095ccb29ee126a860a4e119b04cd8af9d09dd94",
-    "control_kernels.py": "af8ba85b6625517ca5b449e8fde666a265303414b019f3eb4cb070409dbe1eff",
+    "muscle_kernels.py": "5500e23e1a04bb0e3c49315a17ca1f845116946eeb60bd78fd3ecc8646632abf",
+    "control_kernels.py": "6d082a75081423e943ed67c00b5bf249fb23aaae836a4c68bca589b8a4319b9d",
 }
 
 

@@ -30,7 +30,7 @@ from .kernel_inputs import *  # noqa: F401,F403
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
-    "jit.py": "2496a83a63c81f4031fd0b6f160a8efb02c70c064a51abb4604d37540c42a438",
+    "jit.py": "db7f08f686936d6f0caf1b07103236175437f5c91a04f8728641651e5d6cb826",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
 }
 
