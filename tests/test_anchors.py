@@ -12,9 +12,7 @@ Checked, without MkDocs (`mkdocs build --strict` checks the site's own links too
   `{#id}`, an HTML `id="..."`, or the slug MkDocs' toc gives a heading without one);
 * no section sign before a number, no decision number of the old schemes (a D with
   digits, alone or with a dash and digits, or with the I13 prefix) and no numeric
-  anchor (the `#s`, `#d` and `#i13-d` anchors of earlier versions) remains there,
-  except inside a parenthesis that starts with "formerly", the mapping the decisions
-  table keeps for readers of older results;
+  anchor (the `#s`, `#d` and `#i13-d` anchors of earlier versions) remains there;
 * every heading of the model page has an explicit, named anchor, and every row of
   its decisions table is a `decision-` anchor (defined there or linked to the
   paragraph that defines it).
@@ -41,7 +39,6 @@ NUMBERED_SECTION = re.compile(SECTION_SIGN + r"\s?\d")
 # \b keeps "3D", "x1D2" and identifiers like "ND1" out
 DECISION_ID = re.compile(r"\bD\d+[a-z]?\b")
 NUMERIC_ANCHOR = re.compile(r"^(?:s\d[\d-]*|d\d+[a-z]?(?:-\d+)?|i13-d\d+)$")
-FORMERLY = re.compile(r"\(formerly [^)]*\)")
 CITED = re.compile(r"\bdocs/([\w./-]+?\.md)#([\w-]+)")
 MD_LINK = re.compile(r"(?<!!)\[[^\]]*\]\(([^)\s]+)\)")
 
@@ -132,13 +129,11 @@ def bad_citations(files) -> list[str]:
 
 
 def numbers_cited(path: Path, text: str | None = None) -> list[str]:
-    """Each line of a file that cites a section or a decision by number, outside a
-    "(formerly ...)" mapping."""
+    """Each line of a file that cites a section or a decision by number."""
     text = path.read_text() if text is None else text
     out = []
     for i, line in enumerate(text.splitlines(), 1):
-        rest = FORMERLY.sub("", line)
-        found = NUMBERED_SECTION.findall(rest) + DECISION_ID.findall(rest)
+        found = NUMBERED_SECTION.findall(line) + DECISION_ID.findall(line)
         if found:
             out.append(f"{path.name}:{i}: {', '.join(found)}: {line.strip()[:120]}")
     return out
@@ -150,9 +145,8 @@ def test_the_checks_see_what_they_must(tmp_path):
     p = tmp_path / "x.py"
     d = "D"  # written apart, so that this file does not cite by number itself
     bad = [f"see {SECTION_SIGN}3.6", f"{SECTION_SIGN} 5 controller", f"decision {d}6", f"as {d}15a says",
-           f"{d}12-3 baseline", f"study I13-{d}20"]
-    good = ["the paper's " + SECTION_SIGN + "II.2", "a 3D view, 2D arrays", f"(formerly {d}12-3)",
-            f"x (formerly {d}1, " + SECTION_SIGN + f"2.4) y", f"N{d}1 {d}_1 d1 {d}{d}"]
+           f"{d}12-3 baseline", f"study I13-{d}20", f"(formerly {d}12-3)"]
+    good = ["the paper's " + SECTION_SIGN + "II.2", "a 3D view, 2D arrays", f"N{d}1 {d}_1 d1 {d}{d}"]
     text = "\n".join(bad + good)
     assert [int(s.split(":")[1]) for s in numbers_cited(p, text)] == list(range(1, len(bad) + 1))
     page = "# Title\n\n## Named {#named}\n\n## Plain heading `x`\n\n**Row**{#decision-row} text\n" \
