@@ -29,7 +29,7 @@ from .jit import ijit, jit
 # numba's cache checks only this file: the files whose values the compiled code below
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current)
 SOURCES_SHA256 = {
-    "jit.py": "db7f08f686936d6f0caf1b07103236175437f5c91a04f8728641651e5d6cb826",
+    "jit.py": "4b44c4d1b1cfa8f613b1cfc3c1271e24a2fc6c97021aa32c041737246c8a3eb9",
 }
 
 # --- controller kinds: a ControlIn.kind; control_excitations has a branch for each -----

@@ -1,7 +1,7 @@
-"""The package's one JIT policy (jit, ijit, pjit) and numba's threading layer, chosen
-where the kernels first run (use_threading_layer; get_num_threads / set_num_threads),
-where numba's CPU target is also loaded without its BLAS probe
-(load_target_without_blas_probe)."""
+"""The package's one JIT policy (jit, ijit, pjit; select, a branch-free choice) and
+numba's threading layer, chosen where the kernels first run (use_threading_layer;
+get_num_threads / set_num_threads), where numba's CPU target is also loaded without
+its BLAS probe (load_target_without_blas_probe)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ import sys
 import threading
 
 import numba
-
+from numba.core import types
+from numba.extending import intrinsic
 
 
 # Threading layer: a fork-safe one unless the user chose one.  numba's default on
@@ -95,6 +96,30 @@ def load_target_without_blas_probe() -> None:
         arraymath.ensure_blas = probe
     if hasattr(arraymath, "_HAVE_BLAS"):
         arraymath._HAVE_BLAS = importlib.util.find_spec("scipy") is not None
+
+
+@intrinsic
+def select(typingctx, cond, a, b):
+    """a if cond else b, as one LLVM select: both values are computed, one is kept,
+    and no branch is left in the code.  Written as `a if cond else b`, numba emits a
+    branch; LLVM may then sink each value's computation into its side, and a loop
+    whose body keeps such a branch is left scalar by LLVM's cost model on some CPUs
+    (AMD Zen 3: "vectorization is not beneficial").  The kept value is exactly the
+    one the branch would give (a and b are converted to their common numeric type,
+    as the branch's phi would be)."""
+    if not isinstance(cond, types.Boolean):
+        return None
+    common = typingctx.unify_pairs(a, b)
+    if not isinstance(common, (types.Float, types.Integer)):
+        return None
+
+    def codegen(context, builder, sig, args):
+        c, x, y = args
+        x = context.cast(builder, x, sig.args[1], common)
+        y = context.cast(builder, y, sig.args[2], common)
+        return builder.select(c, x, y)
+
+    return common(cond, a, b), codegen
 
 
 # One JIT policy for the package (numba-stats' habit): cached to disk so a second

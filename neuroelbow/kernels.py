@@ -73,10 +73,10 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
-    "jit.py": "db7f08f686936d6f0caf1b07103236175437f5c91a04f8728641651e5d6cb826",
+    "jit.py": "4b44c4d1b1cfa8f613b1cfc3c1271e24a2fc6c97021aa32c041737246c8a3eb9",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
-    "muscle_kernels.py": "5500e23e1a04bb0e3c49315a17ca1f845116946eeb60bd78fd3ecc8646632abf",
-    "control_kernels.py": "6d082a75081423e943ed67c00b5bf249fb23aaae836a4c68bca589b8a4319b9d",
+    "muscle_kernels.py": "124fb51c0f4e05c916be9fd3eaa4dab08223e09daf8530ec43a56404f9831428",
+    "control_kernels.py": "5178a23be250b1c7f898341a69b18c860a6a94960cd87737451df5eb2b22065d",
 }
 
 

@@ -30,7 +30,7 @@ from .kernel_inputs import *  # noqa: F401,F403
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
-    "jit.py": "db7f08f686936d6f0caf1b07103236175437f5c91a04f8728641651e5d6cb826",
+    "jit.py": "4b44c4d1b1cfa8f613b1cfc3c1271e24a2fc6c97021aa32c041737246c8a3eb9",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
 }
 
@@ -203,16 +203,16 @@ def force_velocity(f, q, fiso, lce, mp):
     factor sigma across f = F_isom).  A fraction, so the contraction pass divides
     once for the whole CE step (ce_update).
 
-    Both branches are computed and one is selected: branch-free, so the loop over
-    units that calls this vectorises (SIMD), which halves the muscles' cost.  Each
-    branch is written over a common denominator (below), so v costs one division
-    and the slope none here.
+    Both branches are computed and one is selected (jit.select: no branch is left
+    for LLVM to keep), so the loop over units that calls this vectorises (SIMD),
+    which more than halves the muscles' cost.  Each branch is written over a common
+    denominator (below), so v costs one division and the slope none here.
     """
     lopt = mp[P_LOPT]
     fecc = mp[P_FECC]
     phi = mp[P_FLIN]
     vscale = min(1.0, 3.333 * q) * mp[P_BREL]
-    vshape = mp[P_AREL] * fiso if lce >= lopt else mp[P_AREL]
+    vshape = select(lce >= lopt, mp[P_AREL] * fiso, mp[P_AREL])
     # docs/model.md#force-velocity's formulas over common denominators, so that v and its slope take one
     # division each on either branch.  Concentric: (F_isom + v_shape) / (f + v_shape) - 1
     # = (F_isom - f) / (f + v_shape).  Eccentric, with a = (1 - F_ecc) F_isom = F_isom + p2,
@@ -228,10 +228,10 @@ def force_velocity(f, q, fiso, lce, mp):
     sd = mp[P_SIGMA] * (fiso + vshape)
     vl = vscale * lopt
     con = f <= fiso
-    vn = -vl * (fiso - f) if con else vl * (a * (fh - fiso) * g + e * (f - fh))
-    vd = s if con else sd * e * g
-    num = vl * (fiso + vshape) if con else vl * a * a
-    den = s * s if con else sd * e * e
+    vn = select(con, -vl * (fiso - f), vl * (a * (fh - fiso) * g + e * (f - fh)))
+    vd = select(con, s, sd * e * g)
+    num = select(con, vl * (fiso + vshape), vl * a * a)
+    den = select(con, s * s, sd * e * e)
     return vn / vd, num, den
 
 
@@ -376,17 +376,19 @@ def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
         rv, kv, nv, tv, cnt, sv, jv = rte[m], keys[i, m], n[i, m], tn[i, m], c[i, m], out_s[i, m], out_j[i, m]
         cv = mus.isi_cv[m]
         rate = mus.rate_mode[m] != 0
-        for u in range(nu):
+        # a Hill-only muscle (the internal model's): continuous stimulation at the
+        # noise-free mean rate, no discharges; a loop of its own, branch-free (select), so it vectorises
+        for u in range(nu if rate else 0):
+            r = rv[u]
+            on = em >= r
+            nv[u] = select(on, 0.5 * min(gain * (em - r) + mfr, frmax) / frmax, 0.0)
+            tv[u] = select(on, t_end, np.inf)
+            sv[u] = 0
+            jv[u] = select(pulse, 0.0, jv[u])
+        for u in range(0 if rate else nu):
             spiked = 0
             r = rv[u]
-            if rate:  # a Hill-only muscle: continuous stimulation at the noise-free mean rate
-                if em >= r:
-                    nv[u] = 0.5 * min(gain * (em - r) + mfr, frmax) / frmax
-                    tv[u] = t_end
-                else:
-                    tv[u] = np.inf
-                    nv[u] = 0.0
-            elif em >= r:
+            if em >= r:
                 tnu = tv[u]
                 if tnu < t_end or tnu == np.inf:
                     fr = min(gain * (em - r) + mfr, frmax)
@@ -421,7 +423,7 @@ def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
             gamma = gv[u]
             lse = lm - lce - slack
             fse = ks[u] * lse * lse
-            fse = 0.0 if lse <= 0.0 else fse  # written so a NaN length stays NaN (the guard sees it)
+            fse = select(lse <= 0.0, 0.0, fse)  # written so a NaN length stays NaN (the guard sees it)
             fiso = force_length(lce, mp)
             q = active_state(gamma, lce, mp)
             fq = q * fm[u]
@@ -430,19 +432,19 @@ def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
             # the step's stiffness z = zn / zd = -dt dv/dlce = dt (dv/df) 2 kse lse / (q Fmax),
             # 0 where the tendon is slack (again so a NaN length stays NaN)
             zn = dt * num * (2.0 * ks[u] * lse)
-            zn = 0.0 if lse <= 0.0 else zn
+            zn = select(lse <= 0.0, 0.0, zn)
             zd = den * fq
             cn = cmax * nv[u]
-            tau = t_act if cn >= gamma else t_rel
+            tau = select(cn >= gamma, t_act, t_rel)
             gv[u] = gamma + dt * (cn - gamma) / tau + jv[u]  # "interval": + 0.0, exactly gamma's step
             # a resting unit (q <= qrest; never with the paper's q0 floor, qrest = -1):
             # no force, and its CE follows l_mtc with the tendon at slack (f, v above
             # are 0/0 there and discarded by the select, which keeps the loop SIMD)
             rest = q <= qrest
             lnew = ce_update(lce, v, zn, zd, dt, vm)
-            lv[u] = lm + dt * vm - slack if rest else lnew
+            lv[u] = select(rest, lm + dt * vm - slack, lnew)
             qv[u] = q
-            fv[u] = 0.0 if rest else fse
+            fv[u] = select(rest, 0.0, fse)
         total = 0.0
         for u in range(nu):
             total += fv[u]
