@@ -157,23 +157,16 @@ def build_state(params: ModelParams, keys: np.ndarray, e_init: np.ndarray, lmtc:
     n = 0.5 * fr / params.pool.max_rate_pps
     g = params.muscle.c_mol_l * n
     lm = np.broadcast_to(np.asarray(lmtc, float)[..., None], (T, M, U))
-    # trials whose units start alike (the same Ca2+ and lengths, byte for byte: every
-    # trial of a level) share their equilibria, solved once: a unit's root depends on
-    # its own inputs alone, so each trial gets exactly the root it would get alone
-    rows = np.ascontiguousarray(np.concatenate([g.reshape(T, M * U), lm.reshape(T, M * U)], axis=1))
-    _, first, alike = np.unique(rows.view(np.dtype((np.void, rows.shape[1] * rows.itemsize))).ravel(),
-                                return_index=True, return_inverse=True)
-    nf = first.size
-    roots = np.empty(nf * M * U)
-    K.equilibrium_lce(lm[first].ravel(), g[first].ravel(), np.broadcast_to(fmax, (nf, M, U)).ravel().copy(),
-                      np.broadcast_to(kse, (nf, M, U)).ravel().copy(), mp, roots)
-    lce = roots.reshape(nf, M, U)[alike.ravel()]
+    lce = np.empty(T * M * U)
+    K.equilibrium_lce(lm.ravel().copy(), g.ravel().copy(),
+                      np.broadcast_to(fmax, (T, M, U)).ravel().copy(),
+                      np.broadcast_to(kse, (T, M, U)).ravel().copy(), mp, lce)
     u0 = np.empty(T * M * U)
     K.first_uniforms(keys.ravel(), u0)
     with np.errstate(divide="ignore"):
         tn = np.where(fr > 0, u0.reshape(T, M, U) / np.where(fr > 0, fr, 1.0), np.inf)
     c = np.ones((T, M, U), dtype=np.uint64)  # draw 0 was the phase
-    st = State(g=g.copy(), l=lce, n=n.copy(), tn=tn, c=c,
+    st = State(g=g.copy(), l=lce.reshape(T, M, U), n=n.copy(), tn=tn, c=c,
                out_f=np.zeros((T, M, U)), out_q=np.zeros((T, M, U)),
                out_s=np.zeros((T, M, U), dtype=np.uint8), out_j=np.zeros((T, M, U)), ci=np.zeros((T, M, 2)),
                ts=np.zeros((T, M, U)))

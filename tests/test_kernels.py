@@ -167,25 +167,6 @@ def test_twin_force_velocity_matches_kernel(params):
         assert np.max(np.abs(s_n - kv[:, 1] / kv[:, 2]) / tol_s) > 1e4
 
 
-def test_trials_that_start_alike_share_their_equilibria_exactly(params):
-    """build_state solves the units' equilibria once per distinct start (every trial of
-    a level starts alike); each trial's CE lengths are, bit for bit, those it gets when
-    built alone, whether its excitation, its length or neither differs from the others'."""
-    lref = params.muscle.l_mtc_ref_m
-    e = np.array([[20.0, 5.0], [20.0, 5.0], [20.0, 5.0], [40.0, 5.0], [20.0, 5.0], [20.0, 5.0]])
-    lm = np.full((6, 2), lref)
-    lm[2, 0] += 1e-3  # the same excitations at another flexor length
-    lm[4, 1] -= 1e-3  # ... at another extensor length
-    keys = engine.trial_keys(0, 0, np.arange(6), 2, params.pool.n_units)
-    st, _, _ = engine.build_state(params, keys, e, lm)
-    for t in range(6):
-        alone, _, _ = engine.build_state(params, keys[t:t + 1], e[t:t + 1], lm[t:t + 1])
-        np.testing.assert_array_equal(st.l[t], alone.l[0])
-    np.testing.assert_array_equal(st.l[0], st.l[5])
-    assert not np.array_equal(st.l[0, 0], st.l[2, 0]) and not np.array_equal(st.l[0, 1], st.l[4, 1])
-    assert not np.array_equal(st.l[0, 0], st.l[3, 0])
-
-
 @pytest.mark.parametrize("where", ["grid", "scattered"])
 def test_static_force_solves_each_element_as_its_own_equilibrium(params, where):
     """static_force solves each distinct (length, unit, Ca2+) once; the result is bit
