@@ -29,7 +29,7 @@ from .jit import ijit, jit
 # numba's cache checks only this file: the files whose values the compiled code below
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current)
 SOURCES_SHA256 = {
-    "jit.py": "4b44c4d1b1cfa8f613b1cfc3c1271e24a2fc6c97021aa32c041737246c8a3eb9",
+    "jit.py": "6584176715db78b76536794da26443195b1b8be99dce09e8f4d23b6af7af31cc",
 }
 
 # --- controller kinds: a ControlIn.kind; control_excitations has a branch for each -----

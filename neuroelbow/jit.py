@@ -146,34 +146,46 @@ def pjit(fn):
     return locked
 
 
-def run_blocks(fn, n: int) -> None:
-    """fn(i0, i1) over contiguous blocks of range(n), one block per thread
-    (get_num_threads(), at most n), in parallel; fn a GIL-free compiled call (nogil).
-    The blocks are numba's static schedule (sizes differing by at most one, the larger
-    first); the calling thread runs the first.  Every block ends before this returns:
-    an exception of a block, or a Ctrl-C while waiting, is raised after the last one
-    ended (a block is one chunk of a run: within about a second)."""
+def run_blocks(fn, n: int, per_thread: int = 1) -> None:
+    """fn(i0, i1) over contiguous blocks of range(n) in parallel, on get_num_threads()
+    threads (at most n); fn a GIL-free compiled call (nogil).  per_thread = 1: one block
+    per thread, numba's static schedule (sizes differing by at most one, the larger
+    first; the calling thread runs the first).  per_thread > 1: that many blocks per
+    thread (at most n in all), handed out in order to whichever thread is free, so
+    that trials of unequal cost (an isometric run's levels: its EMG grows with the
+    discharges) do not leave a thread idle while another finishes.  Each element's
+    arithmetic is the same on any thread, so the schedule changes no result.  Every
+    block started ends before this returns: an exception of a block, or a Ctrl-C
+    while waiting, stops the handing out and is raised after the last one ended (a
+    block is a part of one chunk of a run: within about a second)."""
     k = max(1, min(get_num_threads(), n))
     if k == 1:
         fn(0, n)
         return
-    q, r = divmod(n, k)
+    nb = max(k, min(n, k * per_thread))
+    q, r = divmod(n, nb)
     bounds = [0]
-    for b in range(k):
+    for b in range(nb):
         bounds.append(bounds[-1] + q + (b < r))
     errors = []
+    handed = iter(range(nb)) if nb > k else None  # next() on a range iterator: atomic under the GIL
 
-    def block(b):
+    def worker(b):
         try:
-            fn(bounds[b], bounds[b + 1])
+            while b is not None and not errors:
+                fn(bounds[b], bounds[b + 1])
+                b = next(handed, None) if handed is not None else None
         except BaseException as e:  # raised in the caller once every block ended
             errors.append(e)
 
-    threads = [threading.Thread(target=block, args=(b,), name=f"neuroelbow-block-{b}", daemon=True)
+    if handed is not None:
+        for _ in range(k):
+            next(handed)  # blocks 0..k-1 go to the k threads, the rest to whichever is free
+    threads = [threading.Thread(target=worker, args=(b,), name=f"neuroelbow-block-{b}", daemon=True)
                for b in range(1, k)]
     for t in threads:
         t.start()
-    block(0)
+    worker(0)
     for t in threads:
         while t.is_alive():
             try:

@@ -73,10 +73,10 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
-    "jit.py": "4b44c4d1b1cfa8f613b1cfc3c1271e24a2fc6c97021aa32c041737246c8a3eb9",
+    "jit.py": "6584176715db78b76536794da26443195b1b8be99dce09e8f4d23b6af7af31cc",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
-    "muscle_kernels.py": "124fb51c0f4e05c916be9fd3eaa4dab08223e09daf8530ec43a56404f9831428",
-    "control_kernels.py": "5178a23be250b1c7f898341a69b18c860a6a94960cd87737451df5eb2b22065d",
+    "muscle_kernels.py": "37fca9968aeeae64407a73a7119a5519385d5e14d125f2d1a1004c8b04bf25f4",
+    "control_kernels.py": "7f84176563f31f1239b8b08a66426b68ebda4c81d905ee969022cdb02fa456eb",
 }
 
 
@@ -186,14 +186,21 @@ def simulate(k0, k1, dt, plant, muscles, state, control, out):
                        control.feedback, control.inverse, control.field, control.batch, out)
 
 
+# closed_loop's blocks per thread (run_blocks): 4 balance a batch's unequal trials to
+# within ~1/8 of a thread's share, at ~0.1 ms per block's call
+BLOCKS_PER_THREAD = 4
+
+
 def closed_loop(k0, k1, dt, plant, muscles, state, kind, e0, plan, fb, inv, fld, batch, out):
     """simulate's loop, with ControlIn's groups as arguments of their own.  plan, fb and
     inv None: constant excitations e0 (the branches that test `plan is None` are pruned
     when numba compiles that specialisation, before typing).
 
-    The trials run in parallel as contiguous blocks, one per thread (run_blocks: the
-    static schedule numba's parallel loop had), each block one call of the compiled,
-    GIL-free closed_loop_block.  Not a numba parallel loop: its parallel lowering
+    The trials run in parallel as contiguous blocks, BLOCKS_PER_THREAD per thread,
+    handed to whichever thread is free (run_blocks), each block one call of the
+    compiled, GIL-free closed_loop_block: a batch's trials differ in cost (an
+    isometric run's levels in their discharges, and so in their EMG's MUAPs), and one
+    block per thread left a thread idle while the other finished the costly levels.  Not a numba parallel loop: its parallel lowering
     compiled the ~100-line body a second time into a gufunc (measured, cold cache:
     9.1 s of the isometric run's 22.7 s for this loop), and each trial's arithmetic is
     the same either way."""
@@ -203,7 +210,8 @@ def closed_loop(k0, k1, dt, plant, muscles, state, kind, e0, plan, fb, inv, fld,
     nsens = max(plant.s_angle, plant.s_velocity, plant.s_torque) + 1
     use_ci = bool(muscles.mp[P_CI_SD] > 0.0) and state.ci.shape[0] == nt
     run_blocks(lambda i0, i1: closed_loop_block(i0, i1, k0, k1, dt, plant, muscles, state, kind, e0, plan, fb, inv,
-                                                fld, batch, out, count, use_emg, use_ci, nsens), nt)
+                                                fld, batch, out, count, use_emg, use_ci, nsens),
+               nt, per_thread=BLOCKS_PER_THREAD)
 
 
 @jit

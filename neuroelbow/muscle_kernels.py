@@ -30,7 +30,7 @@ from .kernel_inputs import *  # noqa: F401,F403
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
-    "jit.py": "4b44c4d1b1cfa8f613b1cfc3c1271e24a2fc6c97021aa32c041737246c8a3eb9",
+    "jit.py": "6584176715db78b76536794da26443195b1b8be99dce09e8f4d23b6af7af31cc",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
 }
 
