@@ -75,7 +75,7 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 SOURCES_SHA256 = {
     "jit.py": "6584176715db78b76536794da26443195b1b8be99dce09e8f4d23b6af7af31cc",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
-    "muscle_kernels.py": "37fca9968aeeae64407a73a7119a5519385d5e14d125f2d1a1004c8b04bf25f4",
+    "muscle_kernels.py": "7d50a1675b53be2876cbd0c8221e9b89604c6bddcfaacc736c8d3d175262708e",
     "control_kernels.py": "7f84176563f31f1239b8b08a66426b68ebda4c81d905ee969022cdb02fa456eb",
 }
 

@@ -451,12 +451,15 @@ def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
         force[m] = total
 
 
-@pjit
+@jit
 def step_muscles(t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn, c,
                  out_f, out_q, out_s, force):
-    """All trials' muscles by one step, in parallel over trials (the unit kernel on
+    """All trials' muscles by one step, one trial after another (the unit kernel on
     its own, for tests; the arrays are MuscleIn's and UnitState's, in their order;
-    without the common input, which needs its filter state across steps).
+    without the common input, which needs its filter state across steps).  Not a
+    parallel kernel: numba's parallel lowering compiled the unit kernel into a gufunc
+    a second time (9.8 s of a cold test worker's compiling), for calls of one step of
+    a few trials each.
 
     e, lmtc, force: (T, M); keys, g (gamma, mol/l), l (lce, m), n (nFR), tn (next
     discharge time, s; inf = not recruited), c (draw counter, uint64),
@@ -465,7 +468,7 @@ def step_muscles(t, dt, e, lmtc, rte, fmax, kse, keys, mp, g, l, n, tn, c,
     # no common input here, no discharge times (numba's constructor takes no defaults: every field given)
     st = UnitState(g, l, n, tn, c, out_f, out_q, out_s, np.zeros(g.shape), np.zeros((0, e.shape[1], 2)),
                    np.zeros((0, 0, 0)))
-    for i in prange(e.shape[0]):
+    for i in range(e.shape[0]):
         muscles_step_trial(np.int64(i), t, dt, e[i], lmtc[i], np.zeros(e.shape[1]), mus, st, force[i])
 
 
