@@ -85,13 +85,12 @@ def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"neuroelbow {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    def rrd_opts(sp, trial=True):
+    def rrd_opts(sp, trial="which trial to record (default 0)"):
         sp.add_argument("--rrd", help="write a rerun recording of one trial here (open with `neuroelbow view`)")
         sp.add_argument("--spawn", action="store_true", help="stream the recording to a live rerun viewer")
         sp.add_argument("--detail", default="full", choices=("full", "summary"),
                         help="full (every motor unit) or summary (default full)")
-        sp.add_argument("--trial", default=0, type=integer, help=argparse.SUPPRESS if not trial else
-                        "which trial to record, counted over all levels (default 0)")
+        sp.add_argument("--trial", default=0, type=integer, help=trial or argparse.SUPPRESS)
 
     def model_opts(sp):
         sp.add_argument("--params", help="a shipped parameter set's NAME (`neuroelbow params --list`) or a TOML "
@@ -116,7 +115,7 @@ def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
     iso.add_argument("--compare", help="parameter sets (names or TOML files) to run and draw in one Fig. 3, "
                      "e.g. paper,common-drive")
     model_opts(iso)
-    rrd_opts(iso)
+    rrd_opts(iso, trial="which trial to record, counted over all levels (default 0)")
     iso.set_defaults(func=cmd_isometric, flags=FLAGS)
 
     def flex_common(sp):
@@ -166,7 +165,7 @@ def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
     st.add_argument("--resume", action="store_true", help="continue the study in --out, skipping its finished chunks")
     st.add_argument("--scheduler", help="run the chunks on Dask: a scheduler's address (tcp://host:8786) or local:N "
                     "(a LocalCluster of N worker processes on this machine)")
-    st.add_argument("--chunk-trials", type=integer, help="trials per chunk (default: 4 per core, memory-bounded)")
+    st.add_argument("--chunk-trials", type=integer, help="trials per chunk (default: 16 per core, memory-bounded)")
     st.set_defaults(func=cmd_study, flags={"chunk_trials": "--chunk-trials", "scheduler": "--scheduler"})
 
     rep = sub.add_parser("replay", help="re-run a result JSON (or a study directory) and check the numbers are identical")

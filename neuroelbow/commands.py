@@ -132,6 +132,9 @@ def _recording(args, outputs):
             raise UsageError("--spawn needs a display for rerun's viewer, and this session has none (DISPLAY / "
                              "WAYLAND_DISPLAY unset); write --rrd FILE.rrd and open it with "
                              "`neuroelbow view --web FILE.rrd`")
+    if args.trial < 0:
+        raise UsageError(f"--trial {args.trial} records no trial, and {'--rrd' if path is not None else '--spawn'} "
+                         "records one: give --trial 0 or more (default 0)")
     return path, spawn, args.detail, args.trial
 
 

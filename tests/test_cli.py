@@ -186,3 +186,21 @@ def test_rrd_flags_write_verified_recordings(tmp_path, monkeypatch, capsys):
     assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
     assert main(["flex", "--trial", "5", "--trials", "2", "--rrd", "x.rrd"]) == 2
     assert "--trial 5 must be < 2" in capsys.readouterr().err
+
+
+def test_help_states_the_defaults_the_code_uses(capsys):
+    """What --help says a default is, the code uses: the study's chunk size (its trials
+    per core, study_spec.TRIALS_PER_CORE) and the recorded trial (--trial; per level
+    only where there are levels)."""
+    from neuroelbow.cli import build_parser
+    from neuroelbow.study_spec import TRIALS_PER_CORE
+
+    parser = build_parser()
+    helps = {}
+    for name in ("study", "isometric", "flex"):
+        with pytest.raises(SystemExit):
+            parser.parse_args([name, "--help"])
+        helps[name] = " ".join(capsys.readouterr().out.split())
+    assert f"trials per chunk (default: {TRIALS_PER_CORE} per core, memory" in helps["study"]
+    assert "which trial to record, counted over all levels (default 0)" in helps["isometric"]
+    assert "which trial to record (default 0)" in helps["flex"] and "levels" not in helps["flex"].split("--trial")[-1]

@@ -129,6 +129,9 @@ CASES = [
     (I + ["--duration", "1e9"], "of memory"),
     (I + ["--trials", "100000"], "of memory"),
     (["flex", "--speed", "1e-6"], "of memory"),
+    # a recording of no trial (--trial -1: the API's "none"), refused before the run
+    (I + ["--trial", "-1", "--rrd", "x.rrd"], "--trial -1 records no trial, and --rrd records one"),
+    (["flex", "--trials", "2", "--trial", "-1", "--rrd", "x.rrd"], "--trial -1 records no trial"),
     (["isometric", "--target-mvc", "0.01"], "lies below the resting force"),
     (["flex", "--resistance", "100"], "needs more flexor torque than the muscle delivers"),
     (I + ["--mjcf", "gear0.xml"], "has gear 0"),
