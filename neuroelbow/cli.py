@@ -240,6 +240,8 @@ def main(argv=None) -> int:
     """The command line; returns its exit status.  Ctrl-C and SIGTERM end it with one
     line (exit status 130 / 143) wherever they come, the start-up imports included."""
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    stdout = sys.stdout
+    sys.stdout = _ClosedReaderSafe(stdout)
     try:
         return _main(argv)
     except KeyboardInterrupt as e:  # before a command's own handling: parsing, imports
@@ -250,6 +252,8 @@ def main(argv=None) -> int:
         return EXIT_SIGINT
     finally:
         signal.signal(signal.SIGTERM, previous)
+        if sys.stdout.__class__ is _ClosedReaderSafe:
+            sys.stdout = stdout
         if started_as_command() and argv is None:
             # the process ends now: a further Ctrl-C or SIGTERM while Python runs its atexit
             # handlers ends it at once with the status that signal means, and is ignored
@@ -262,6 +266,46 @@ def main(argv=None) -> int:
 
 
 _ENDING = False
+
+
+class _ClosedReaderSafe:
+    """sys.stdout while a command runs: when its reader goes away (`neuroelbow ... | head
+    -1`: a broken pipe), the rest of what it prints goes nowhere and the run goes on to
+    write its files (--json, --plot, --rrd), instead of ending at the first print
+    with them unwritten.  Everything else is the stream's own."""
+
+    def __init__(self, stream):
+        self._stream = stream
+        self.reader_gone = False
+
+    def write(self, text):
+        if not self.reader_gone:
+            try:
+                return self._stream.write(text)
+            except BrokenPipeError:
+                self._gone()
+        return len(text)
+
+    def flush(self):
+        if not self.reader_gone:
+            try:
+                self._stream.flush()
+            except BrokenPipeError:
+                self._gone()
+
+    def _gone(self):
+        self.reader_gone = True
+        import os
+
+        try:  # what the stream still buffers, and Python's flush at exit, go to /dev/null
+            fd = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(fd, self._stream.fileno())
+            os.close(fd)
+        except (OSError, ValueError, AttributeError):
+            pass
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
 
 
 @atexit.register  # registered before Dask's (imported later): runs after them

@@ -204,3 +204,18 @@ def test_help_states_the_defaults_the_code_uses(capsys):
     assert f"trials per chunk (default: {TRIALS_PER_CORE} per core, memory" in helps["study"]
     assert "which trial to record, counted over all levels (default 0)" in helps["isometric"]
     assert "which trial to record (default 0)" in helps["flex"] and "levels" not in helps["flex"].split("--trial")[-1]
+
+
+def test_a_reader_that_goes_away_leaves_the_files_written(tmp_path):
+    """`neuroelbow isometric ... --json F | head -1`: the pipe to the terminal's reader
+    breaks at the first print, and the run still writes its --json (exit 0, no
+    "Broken pipe" error and no traceback)."""
+    cmd = [sys.executable, "-c", "import sys; from neuroelbow.cli import main; sys.exit(main())", "isometric",
+           "--excitation", "5", "--trials", "1", "--duration", "0.2", "--discard", "0", "--json", "one.json"]
+    with subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          env=dict(os.environ, RERUN_ANALYTICS="false")) as p:
+        p.stdout.close()  # the reader is gone before the command prints anything
+        err = p.stderr.read()
+        assert p.wait(timeout=300) == 0, err
+    assert "Broken pipe" not in err and "Traceback" not in err, err
+    assert json.loads((tmp_path / "one.json").read_text())["scenario"] == "isometric"
