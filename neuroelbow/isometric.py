@@ -150,13 +150,15 @@ def _run_batch(params, plant, excitations, stream, protocol, seed, progress=None
 CALIBRATION_RTOL = 1e-2
 
 
-def check_above_rest(params: ModelParams, targets_pct, mvc_n: float, rtol: float = CALIBRATION_RTOL) -> None:
+def check_above_rest(params: ModelParams, targets_pct, mvc_n: float, rtol: float = CALIBRATION_RTOL,
+                     lmtc_m: float | None = None) -> None:
     """Refuse (CalibrationError) the first %MVC target below the resting force (E = 0,
     the floor of the force: no excitation meets it) by more than rtol, against the MVC
     force mvc_n (N): the one refusal, before a run (scenarios.isometric, against the
-    static MVC) and in calibrate (against the measured one)."""
+    static MVC) and in calibrate (against the measured one, at the held length lmtc_m:
+    hold_lmtc_m)."""
     targets = np.asarray(targets_pct, float) / 100.0 * mvc_n
-    floor_n = resting_force_n(params)
+    floor_n = resting_force_n(params, lmtc_m)
     low = np.flatnonzero(targets * (1.0 + rtol) < floor_n)
     if low.size:
         i = int(low[0])
@@ -173,8 +175,20 @@ def check_above_rest(params: ModelParams, targets_pct, mvc_n: float, rtol: float
 MVC_STATIC_RTOL = 0.10
 
 
-def check_mvc(params: ModelParams, mvc_n: float) -> None:
-    static = float(static_force(MVC_EXCITATION, params.muscle.l_mtc_ref_m, params))
+def hold_lmtc_m(params: ModelParams, plant: Plant) -> float:
+    """The flexor's musculotendon length (m) with the elbow held at
+    plant.hold_angle_deg (l_mtc_ref at the default 90 deg, where it is exactly
+    l_mtc_ref): where an isometric trial's static forces are."""
+    dth = math.radians(params.plant.hold_angle_deg) - math.radians(params.plant.theta_ref_deg)
+    return params.muscle.l_mtc_ref_m - plant.moment_arms_m[0] * dth
+
+
+def check_mvc(params: ModelParams, mvc_n: float, lmtc_m: float | None = None) -> None:
+    """Refuse (SimulationError) a simulated MVC force mvc_n (N) more than
+    MVC_STATIC_RTOL from the static one at the held length lmtc_m (hold_lmtc_m;
+    None: l_mtc_ref)."""
+    lm = params.muscle.l_mtc_ref_m if lmtc_m is None else lmtc_m
+    static = float(static_force(MVC_EXCITATION, lm, params))
     if not (math.isfinite(mvc_n) and abs(mvc_n - static) <= MVC_STATIC_RTOL * static):
         raise engine.SimulationError(
             f"the simulated MVC force {mvc_n:.4g} N is not the muscle's static MVC {static:.4g} N (E = 100, "
@@ -188,12 +202,13 @@ def measure_mvc(params: ModelParams, plant: Plant, protocol: IsometricProtocol, 
     return float(lv[0]["mean"].mean())
 
 
-def resting_force_n(params: ModelParams) -> float:
+def resting_force_n(params: ModelParams, lmtc_m: float | None = None) -> float:
     """The flexor's force at E = 0 (N): every unit silent, active state at its resting
-    floor muscle.q0, in static equilibrium at l_mtc_ref.  No noise acts at E = 0, so
-    this is exactly the mean force of a trial at E = 0 and the floor of the
-    force-excitation curve."""
-    return float(static_force(0.0, params.muscle.l_mtc_ref_m, params))
+    floor muscle.q0, in static equilibrium at lmtc_m (default l_mtc_ref; an isometric
+    trial's: hold_lmtc_m).  No noise acts at E = 0, so this is exactly the mean force
+    of a trial at E = 0 and the floor of the force-excitation curve."""
+    lm = params.muscle.l_mtc_ref_m if lmtc_m is None else lmtc_m
+    return float(static_force(0.0, lm, params))
 
 
 def cv_zeroed(m: dict, baseline_n: np.ndarray, method: str) -> np.ndarray:
@@ -242,9 +257,10 @@ def calibrate(params, plant, targets_pct, mvc_n, protocol, seed, log=None, rtol=
     {"converged", "iterations", "max_error_pct"})."""
     targets = np.asarray(targets_pct, float) / 100.0 * mvc_n
     L = targets.size
-    check_above_rest(params, targets_pct, mvc_n, rtol)
+    lm = hold_lmtc_m(params, plant)
+    check_above_rest(params, targets_pct, mvc_n, rtol, lm)
     egrid = np.linspace(0.0, 100.0, 4001)
-    fstat = static_force(egrid, params.muscle.l_mtc_ref_m, params, engine.plant_constants(params, plant, 1, static=True))
+    fstat = static_force(egrid, lm, params, engine.plant_constants(params, plant, 1, static=True))
     if (targets > fstat[-1] * 1.2).any():
         i = int(np.flatnonzero(targets > fstat[-1] * 1.2)[0])
         raise CalibrationError(f"target {targets_pct[i]} %MVC is not reachable with E <= 100")
@@ -369,7 +385,7 @@ def run_isometric(params: ModelParams, plant: Plant, *, excitations=None, target
             mvc = measure_mvc(params, plant, protocol, seed)
             if log:
                 log(f"MVC force {mvc:.1f} N (E = 100, {protocol.trials} trials)")
-            check_mvc(params, mvc)  # before calibrating against it
+            check_mvc(params, mvc, hold_lmtc_m(params, plant))  # before calibrating against it
             targets = [float(x) for x in target_mvc_pct]
             exc, lv, calibration = calibrate(params, plant, targets, mvc, protocol, seed, log=log)
             res = None
@@ -391,7 +407,7 @@ def run_isometric(params: ModelParams, plant: Plant, *, excitations=None, target
             rest = lv.pop()
             if log:
                 log(f"MVC force {mvc:.1f} N (E = 100, {protocol.trials} trials, in the same batch)")
-            check_mvc(params, mvc)
+            check_mvc(params, mvc, hold_lmtc_m(params, plant))
         base = rest["mean"]  # per trial (N)
         levels = []
         for e, tgt, m in zip(exc, targets, lv):

@@ -82,14 +82,14 @@ def iso_reference(study, name) -> dict:
     At E = 0 no unit is recruited, so nothing is drawn and every trial's baseline is
     the same number (neuroelbow.isometric runs it on every trial's keys and gets an
     SD of 0; tests/test_study.py compares the two)."""
-    from .isometric import IsometricProtocol, isometric_trial_measures, calibrate, measure_mvc, check_mvc
+    from .isometric import IsometricProtocol, isometric_trial_measures, calibrate, measure_mvc, check_mvc, hold_lmtc_m
 
     m = set_model(study, name)
     s = study["settings"]
     proto = IsometricProtocol(trials=min(study["trials"], MVC_TRIALS), duration_s=s["duration_s"],
                               discard_s=s["discard_s"])
     mvc = measure_mvc(m.params, m.plant, proto, study["seed"])
-    check_mvc(m.params, mvc)
+    check_mvc(m.params, mvc, hold_lmtc_m(m.params, m.plant))
     targets = sorted({c["target_mvc_pct"] for c in study["conditions"]
                       if c["param_set"] == name and c["target_mvc_pct"] is not None})
     exc = {}

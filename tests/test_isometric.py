@@ -64,3 +64,21 @@ def test_cv_at_2_to_5_pct_in_physiological_band(model):
         ref = MORITZ_2005_CV[int(lv["target_mvc_pct"])]
         assert lv["mean_force_mvc_pct"] == pytest.approx(lv["target_mvc_pct"], rel=0.01)
         assert ref / 2 <= lv["cv_force_pct"]["mean"] <= ref * 2, lv
+
+
+@pytest.mark.parametrize("hold_deg", [10.0, 145.0])
+def test_a_hold_angle_of_the_documented_range_runs_against_its_own_static_forces(hold_deg):
+    """plant.hold_angle_deg anywhere in [0, 145]: the MVC check and the %MVC calibration
+    compare the trials with the static forces at the held length (hold_lmtc_m), not at
+    l_mtc_ref (there the static MVC is 1959 N and the MVC held at 10 deg 830 N, which
+    was refused as 'the contraction dynamics do not settle')."""
+    from neuroelbow.isometric import MVC_STATIC_RTOL, hold_lmtc_m
+    from neuroelbow.kernels import static_force
+
+    m = ne.Model(ne.ModelParams.from_dict({"plant": {"hold_angle_deg": hold_deg}}))
+    lm = hold_lmtc_m(m.params, m.plant)
+    assert abs(lm - m.params.muscle.l_mtc_ref_m) > 0.01  # far from the reference length: a real test
+    run = ne.isometric(m, target_mvc=[5.0], trials=2, duration_s=1.0, discard_s=0.5, seed=1).run
+    static = float(static_force(100.0, lm, m.params))
+    assert abs(run["mvc_force_n"] - static) <= MVC_STATIC_RTOL * static
+    assert abs(run["levels"][0]["mean_force_mvc_pct"] - 5.0) <= 5.0 * 0.05  # calibrated at that length
