@@ -3,7 +3,7 @@ checked by neuroelbow.checks and refused in one line (ParameterError) before any
 
 from __future__ import annotations
 
-from .checks import choice, flag, integer, number, numbers, run_seed
+from .checks import bad_value, choice, flag, integer, number, numbers, run_seed
 from .isometric import IsometricProtocol
 from .movement import DEFAULT_WINDOW_S, FIELDS
 from .params import ParameterError
@@ -82,11 +82,20 @@ def _validate_flex_common(inputs: dict) -> dict:
     return out
 
 
+def _no_level_without_a_field(name: str, levels, field: str) -> None:
+    """Field "none" has no level: a resistance other than 0 with it would be recorded
+    and never act (and two conditions that differ only in it are the same run)."""
+    for v in levels:
+        if field == "none" and v != 0.0:
+            raise bad_value(name, v, "is a level of no field (field 'none' has none): give 0, or choose a field")
+
+
 def validate_flex_inputs(inputs: dict) -> dict:
     _require(inputs, FLEX_INPUTS, "flex")
     out = _validate_flex_common(inputs)
     out["speed_deg_s"] = number("speed_deg_s", inputs["speed_deg_s"], lo=0.0, lo_open=True)
     out["resistance_nm"] = number("resistance_nm", inputs["resistance_nm"], lo=0.0)
+    _no_level_without_a_field("resistance_nm", [out["resistance_nm"]], out["field"])
     return out
 
 
@@ -95,4 +104,5 @@ def validate_sweep_inputs(inputs: dict) -> dict:
     out = _validate_flex_common(inputs)
     out["speeds_deg_s"] = numbers("speeds_deg_s", inputs["speeds_deg_s"], lo=0.0, lo_open=True)
     out["resistances_nm"] = numbers("resistances_nm", inputs["resistances_nm"], lo=0.0)
+    _no_level_without_a_field("resistances_nm", out["resistances_nm"], out["field"])
     return out

@@ -129,6 +129,9 @@ CASES = [
     (I + ["--duration", "1e9"], "of memory"),
     (I + ["--trials", "100000"], "of memory"),
     (["flex", "--speed", "1e-6"], "of memory"),
+    # a resistance with no field: recorded, and acting on nothing
+    (["flex", "--field", "none", "--resistance", "1"], "--resistance 1 is a level of no field"),
+    (["sweep", "--field", "none", "--speeds", "5", "--resistances", "0,1"], "--resistances 1 is a level of no field"),
     # a recording of no trial (--trial -1: the API's "none"), refused before the run
     (I + ["--trial", "-1", "--rrd", "x.rrd"], "--trial -1 records no trial, and --rrd records one"),
     (["flex", "--trials", "2", "--trial", "-1", "--rrd", "x.rrd"], "--trial -1 records no trial"),
