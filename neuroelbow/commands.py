@@ -36,7 +36,8 @@ def float_list(text: str) -> list[float]:
         try:
             out.append(float(p))
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r}: {p!r} is not a number") from None
+            raise argparse.ArgumentTypeError(f"{p!r} is not a number" if len(parts) == 1 else
+                                             f"{text!r}: {p!r} is not a number") from None
     return out
 
 
@@ -77,7 +78,10 @@ def error_message(e, flags=FLAGS) -> str:
 
         v = e.value
         shown = f"{v:g}" if isinstance(v, float) and math.isfinite(v) else compact(v)
-        return f"{flags[name]} {shown} {e.what}"
+        what = e.what
+        if name == "detail_trial":  # --trial only names a trial to record: its -1 ("none") is refused there
+            what = what.replace(", or -1 for none", "")
+        return f"{flags[name]} {shown} {what}"
     return str(e)
 
 

@@ -161,7 +161,7 @@ def check_distinct(outputs: dict, inputs: dict | None = None, labels: dict | Non
                                   f"output its own path")
         for kb, pb in ins:
             if _same(pa, pb):
-                raise OutputError(f"{who(ka, pa)} is the input {who(kb, pb)}; refusing to overwrite an input")
+                raise OutputError(f"{who(ka, pa)} is an input ({who(kb, pb)}); refusing to overwrite an input")
 
 
 def check_out_dir(path, name: str = "--out", *, nonempty: str | None = None, allow_nonempty: bool = False) -> Path:

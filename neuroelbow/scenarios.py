@@ -93,7 +93,7 @@ def _detail_trial(v, n: int) -> int:
     (the range said as what it means, not as "-1..n-1")."""
     v = integer("detail_trial", v)
     if not -1 <= v < n:
-        raise bad_value("detail_trial", v, f"must be < {n} (the run's number of trials), or -1 for none")
+        raise bad_value("detail_trial", v, f"must be in [0, {n}) (the run's trials), or -1 for none")
     return v
 
 

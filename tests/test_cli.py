@@ -185,7 +185,8 @@ def test_rrd_flags_write_verified_recordings(tmp_path, monkeypatch, capsys):
         assert v.returncode == 0, v.stdout + v.stderr
     assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
     assert main(["flex", "--trial", "5", "--trials", "2", "--rrd", "x.rrd"]) == 2
-    assert "--trial 5 must be < 2" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--trial 5 must be in [0, 2) (the run's trials)" in err and "-1" not in err
 
 
 def test_help_states_the_defaults_the_code_uses(capsys):

@@ -267,3 +267,20 @@ def test_catalogue_shows_what_the_command_prints(outcomes, workdir):
         assert (q.returncode, hooks.message(q.stderr)) == (p.returncode, hooks.message(p.stderr)), \
             hooks.command_line(CASES[i][0])
         assert "Traceback" not in p.stderr
+
+
+def test_a_message_says_each_thing_once(workdir, monkeypatch, capsys):
+    """A lone bad number is named once ('abc' is not a number, not "'abc': 'abc' ..."),
+    and an output that is an input says which input it is."""
+    from neuroelbow.cli import main
+
+    monkeypatch.chdir(workdir)
+    for args in (["isometric", "--excitation", "abc"], ["isometric", "--excitation", "5,abc"]):
+        with pytest.raises(SystemExit) as ex:  # argparse's usage error
+            main(args)
+        assert ex.value.code == 2
+    first, second = capsys.readouterr().err.splitlines()
+    assert "'abc' is not a number" in first and first.count("'abc'") == 1, first
+    assert "'5,abc': 'abc' is not a number" in second
+    assert main(["replay", "run.json", "--json", "run.json"]) == 2
+    assert "--json 'run.json' is an input (" in capsys.readouterr().err
