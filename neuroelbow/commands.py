@@ -424,12 +424,21 @@ def cmd_demo(args) -> int:
     # (--overwrite); never a file, a device, or a directory with a symlink out of it
     outdir = check_out_dir(args.out, "--out", allow_nonempty=args.overwrite,
                            nonempty="give --overwrite to replace the demo's outputs in it, or another directory")
+    # the recording is checked before --out is made (a refused run leaves no empty
+    # directory), except one inside --out, which is checked with the demo's files below
+    inside = args.rrd is not None and Path(args.rrd).resolve().parent == outdir.resolve()
+    rec = _recording(args, {"--rrd": Path(args.rrd)} if inside else _check_io(args, {"--rrd": args.rrd}))
+    made = not outdir.exists()
     outdir.mkdir(parents=True, exist_ok=True)
     names = {"isometric.json": outdir / "isometric.json", "flex.json": outdir / "flex.json",
              "fig3.png": outdir / "fig3.png"}
     labels = {f"--out/{k}": f"{k} in --out {args.out!r}" for k in names}
-    out = _check_io(args, {**{f"--out/{k}": v for k, v in names.items()}, "--rrd": args.rrd}, labels=labels)
-    rec = _recording(args, out)
+    try:
+        _check_io(args, {**{f"--out/{k}": v for k, v in names.items()}, "--rrd": args.rrd}, labels=labels)
+    except BaseException:
+        if made:
+            outdir.rmdir()
+        raise
     model = api.Model()
     t0 = time.perf_counter()
     print("neuroelbow demo: the paper's isometric experiment at low force (Fig. 3)")

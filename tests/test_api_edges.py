@@ -251,6 +251,12 @@ def test_demo_names_its_files_once(tmp_path, capsys, no_sim):
     code, err = run_cli(["demo", "--out", str(d), "--rrd", str(d / "flex.json")], capsys)
     assert code == 2 and err == [f"neuroelbow: error: flex.json in --out {str(d)!r} and --rrd "
                                  f"{str(d / 'flex.json')!r} are the same file; give each output its own path"], err
+    assert not d.exists(), "a refused demo leaves no --out directory behind"
+    code, err = run_cli(["demo", "--out", str(d), "--rrd", str(tmp_path / "nowhere" / "x.rrd")], capsys)
+    assert code == 2 and err == [f"neuroelbow: error: --rrd {str(tmp_path / 'nowhere' / 'x.rrd')!r}: directory "
+                                 f"{str(tmp_path / 'nowhere')!r} does not exist"], err
+    assert not d.exists(), "the recording is checked before --out is made"
+    d.mkdir()
     iso = d / "isometric.json"
     iso.write_text("{}")
     os.chmod(iso, stat.S_IRUSR)
