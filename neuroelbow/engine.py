@@ -80,14 +80,16 @@ RUN_CHUNK_STEPS = 1000
 
 def estimate_run_bytes(trials: int, nsteps: int, n_units: int, *, detail: bool = False,
                        plan: bool = False, emg: bool = True, dt: float = 1e-3,
-                       chunk_steps: int = RUN_CHUNK_STEPS) -> int:
+                       chunk_steps: int = RUN_CHUNK_STEPS, learn_bytes: int = 0) -> int:
     """Peak bytes of a run of trials x nsteps: the recorded channels (NCHANNEL float64
     per trial-step, plus 30 % for the measures' temporary copies), the per-trial
     MjData and unit state, the one trial's per-unit detail if kept, the movement
     plan (3 arrays plus the plan's own temporaries, ~12 float64 per step), and the
     surface EMG's buffers (emg.accumulator_bytes: every scenario synthesises it; ~0.3
     MB per trial at the 1 ms step in chunks of 1000 steps, and the detail trial's
-    whole EMG)."""
+    whole EMG).  learn_bytes: the peak of learning the run's feed-forward first
+    (feedforward.learning_bytes, 0 if nothing is learned); the learning's arrays are
+    freed before the run allocates its own, so the run needs the larger of the two."""
     b = 1.3 * trials * nsteps * K.NCHANNEL * 8 + trials * _PER_TRIAL_BYTES
     if detail:
         b += nsteps * 2 * n_units * (8 + 8 + 1)
@@ -97,19 +99,26 @@ def estimate_run_bytes(trials: int, nsteps: int, n_units: int, *, detail: bool =
         from .emg import accumulator_bytes
 
         b += accumulator_bytes(trials, min(int(chunk_steps), int(nsteps)), dt, detail_steps=nsteps if detail else 0)
-    return int(b)
+    return int(max(b, learn_bytes))
 
 
 def check_memory(trials: int, nsteps: int, n_units: int, *, knob: str, detail: bool = False,
-                 plan: bool = False, emg: bool = True, dt: float = 1e-3, chunk_steps: int = RUN_CHUNK_STEPS) -> None:
+                 plan: bool = False, emg: bool = True, dt: float = 1e-3, chunk_steps: int = RUN_CHUNK_STEPS,
+                 learn_bytes: int = 0, learn_what: str = "", learn_knob: str = "") -> None:
     """Refuse (ResourceError) a run whose arrays would exceed the available memory,
-    before anything is allocated.  knob: what the user should change.  Within
-    checks.inputs_checked() (a budget the caller has checked), nothing."""
+    before anything is allocated.  knob: what the user should change.  learn_bytes:
+    the peak of learning its feed-forward first (estimate_run_bytes), learn_what its
+    size in words and learn_knob what to change when the learning is what does not
+    fit.  Within checks.inputs_checked() (a budget the caller has checked), nothing."""
     if checked_by_caller():
         return
     need = estimate_run_bytes(trials, nsteps, n_units, detail=detail, plan=plan, emg=emg, dt=dt,
-                              chunk_steps=chunk_steps)
+                              chunk_steps=chunk_steps, learn_bytes=learn_bytes)
     avail = available_memory_bytes()
+    if avail is not None and need > avail and learn_bytes and need == learn_bytes:
+        raise ResourceError(
+            f"the feed-forward's learning needs about {fmt_bytes(need)} of memory for this run ({learn_what}), "
+            f"more than the {fmt_bytes(avail)} available; {learn_knob}")
     if avail is not None and need > avail:
         raise ResourceError(
             f"this run needs about {fmt_bytes(need)} of memory ({compact(trials)} trial(s) x "

@@ -399,6 +399,53 @@ def learn_plans_on_plants(jobs, *, batch: bool = True) -> None:
 # them (and the arm's mean speed, within the schedule's ~3 % tracking band)
 FF_LEARN_DT_S = 1e-3
 
+# The learning's peak memory per plan step (at FF_LEARN_DT_S), what the up-front memory
+# check counts (learning_bytes) besides the trials' time series: each level's targets,
+# excitations and forces (n, 2) side by side, a batch round's concatenated excitations
+# and forces with the previous round's still held, the filtfilt temporaries and the
+# internal model's lengths and rates.  Measured (peak RSS above the warmed process,
+# NEUROELBOW_CACHE_DIR=off, the default flexion's 9 levels): 102 / 229 / 406 / 809 MB for
+# plans of 0.10 / 0.20 / 0.40 / 0.80 M steps, 1008 B per step with no fixed cost (the
+# 0.2 M plan's 1132 B/step: the allocator's mmap threshold); with one level
+# (cocontraction_span_pct = 0) 32 / 77 MB for 0.2 / 0.4 M steps, 227 B per step: so ~130
+# B per step shared and ~98 B per level.  Counted with a margin of about 30 % (1322 B
+# per step with 9 levels, 298 with one):
+FF_LEARN_BYTES_PER_STEP = 170  # the levels' shared arrays
+FF_LEARN_BYTES_PER_STEP_LEVEL = 128  # each level's
+# the plan's own arrays at the plant's step while it is learned (plan_forces: theta,
+# w, a, tau, load, cc, b_ext; engine.estimate_run_bytes counts 12 float64 per step for
+# a run's plan) and a resampling's copies at another step: float64 per plant step
+FF_PLAN_FLOATS_PER_STEP = 17
+
+
+def learning_levels(params) -> int:
+    """The co-contraction levels the dynamic feed-forward learns side by side
+    (_learn_plan_at: the schedule's FF_CC_LEVELS where it varies the co-contraction,
+    else one)."""
+    ctl = params.controller
+    varies = ctl.cocontraction_span_pct > 0 and (ctl.cocontraction_pct_mvc > 0 or ctl.cocontraction_load_gain > 0)
+    return FF_CC_LEVELS if varies else 1
+
+
+def learning_steps(nsteps: int, dt: float) -> int:
+    """The steps of a plan of nsteps at dt as the feed-forward learns it (at
+    FF_LEARN_DT_S, _learn_plan)."""
+    if math.isclose(dt, FF_LEARN_DT_S, rel_tol=1e-12):
+        return int(nsteps)
+    return int(math.floor((int(nsteps) - 1) * dt / FF_LEARN_DT_S + 1e-9)) + 1
+
+
+def learning_bytes(params, nsteps: int, dt: float) -> int:
+    """Peak bytes of learning the feed-forward of a plan of nsteps at dt with
+    params.controller (0 for controller.feedforward = "static": nothing is learned),
+    the plan's own arrays included; what engine.check_memory weighs against the
+    available memory before the learning allocates anything (a run's arrays come after
+    the learning's are freed)."""
+    if params.controller.feedforward != "dynamic":
+        return 0
+    per = FF_LEARN_BYTES_PER_STEP + FF_LEARN_BYTES_PER_STEP_LEVEL * learning_levels(params)
+    return int(per * learning_steps(nsteps, dt) + FF_PLAN_FLOATS_PER_STEP * 8 * int(nsteps))
+
 
 def learn_plan(params, plant, theta, w, tau, cc, b_ext=0.0, *, batch: bool = True):
     """controller.feedforward = "dynamic": each muscle's force (its co-contraction
