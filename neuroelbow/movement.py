@@ -37,7 +37,7 @@ from .emg import EMG_MODEL
 from . import measures as M
 from .checks import checked_by_caller, inputs_checked, integer
 from .feedforward import (FF_LEARN_DT_S, cocontraction_schedule, feedforward_excitation,  # noqa: F401
-                          inverse_table)
+                          inverse_table, learning_bytes, learning_levels, learning_steps)
 from .flexion_analysis import (ATTRIBUTION, ATTRIBUTION_COMMON_INPUT, DAMPING_PARTS, attribution,  # noqa: F401
                                damping_decomposition, impedance, impedance_and_damping)
 from .flexion_inputs import build_inputs, check_inputs, learn_feedforwards
@@ -45,7 +45,7 @@ from .flexion_measures import (BAND_COLUMNS, BAND_KEY, DEFAULT_WINDOW_S, MEASURE
                                TRACKING_MIN_FRAC, band_column, condition_measures, cv_window_steps,
                                speed_windows, trial_measures)
 from .flexion_plan import DEFAULT_FIELD, FIELDS, RENAMED_FIELDS, Field, FlexionPlan  # noqa: F401
-from .params import ModelParams
+from .params import ModelParams, compact
 from .plant import Plant
 
 __all__ = ["run_flexion", "check_condition", "summarize", "realtime_flexion_inputs",
@@ -75,8 +75,15 @@ def check_condition(params: ModelParams, plant: Plant, plan: FlexionPlan, field:
         return
     plan.validate(plant, window_s)
     field.validate()
-    engine.check_memory(trials, plan.nsteps(plant.dt), params.pool.n_units, detail=detail, plan=True,
-                        knob="lower trials, or the duration (amplitude / speed: a faster or shorter flexion)")
+    nsteps = plan.nsteps(plant.dt)
+    levels = learning_levels(params)
+    engine.check_memory(trials, nsteps, params.pool.n_units, detail=detail, plan=True,
+                        knob="lower trials, or the duration (amplitude / speed: a faster or shorter flexion)",
+                        learn_bytes=learning_bytes(params, nsteps, plant.dt),
+                        learn_what=f"{compact(learning_steps(nsteps, plant.dt))} plan steps x {levels} "
+                                   f"co-contraction level{'s' if levels > 1 else ''}",
+                        learn_knob='give a faster speed or a smaller amplitude (a shorter plan), or '
+                                   'controller.feedforward = "static" (nothing learned)')
 
 
 def run_flexion(params: ModelParams, plant: Plant, plan: FlexionPlan, field: Field, *,

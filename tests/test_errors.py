@@ -284,3 +284,85 @@ def test_a_message_says_each_thing_once(workdir, monkeypatch, capsys):
     assert "'5,abc': 'abc' is not a number" in second
     assert main(["replay", "run.json", "--json", "run.json"]) == 2
     assert "--json 'run.json' is an input (" in capsys.readouterr().err
+
+
+# --- the feed-forward's learning counted in the up-front memory check -------------------------
+# 40 deg at 0.001 deg/s: a 40 000 s plan, 40 M steps.  Its 2 trials' time series (~11 GB)
+# fit in the 16 GB "available" below; the learning of its dynamic feed-forward (9
+# co-contraction levels side by side, ~1 kB per plan step: ~50 GB) does not.  Before
+# the fix the check passed and the learning died of a MemoryError (or the OOM killer).
+SLOW = ["flex", "--speed", "0.001", "--trials", "2"]
+FAKE_AVAILABLE = 16 * 10 ** 9
+
+
+def _nothing_allocated(monkeypatch):
+    """The plan is neither sampled nor learned: the refusal comes before either."""
+    from neuroelbow import feedforward
+    from neuroelbow.flexion_plan import FlexionPlan
+
+    def boom(*a, **k):
+        raise AssertionError("the plan was sampled or learned before the memory check refused it")
+
+    monkeypatch.setattr(FlexionPlan, "sample", boom)
+    monkeypatch.setattr(feedforward, "learn_plan", boom)
+
+
+def test_a_flexion_whose_feedforward_learning_would_not_fit_is_refused_up_front(monkeypatch, capsys):
+    from neuroelbow import cli, engine
+
+    monkeypatch.setattr(engine, "available_memory_bytes", lambda: FAKE_AVAILABLE)
+    _nothing_allocated(monkeypatch)
+    assert cli.main(SLOW) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("neuroelbow: error: "), lines
+    msg = lines[0]
+    assert "feed-forward's learning" in msg and "of memory" in msg and "16 GB available" in msg, msg
+    assert "faster speed" in msg and 'controller.feedforward = "static"' in msg, msg
+
+
+def test_the_learning_is_counted_only_where_a_dynamic_feedforward_is_learned(monkeypatch):
+    """The same plan with the static feed-forward (nothing learned) fits the same
+    memory; so does the default flexion with its dynamic one."""
+    import neuroelbow as ne
+    from neuroelbow import engine
+    from neuroelbow.movement import Field, FlexionPlan, check_condition
+
+    monkeypatch.setattr(engine, "available_memory_bytes", lambda: FAKE_AVAILABLE)
+    _nothing_allocated(monkeypatch)
+    static = ne.Model({"controller": {"feedforward": "static"}})
+    check_condition(static.params, static.plant, FlexionPlan(speed_deg_s=0.001), Field(), 2)
+    dynamic = ne.Model()
+    check_condition(dynamic.params, dynamic.plant, FlexionPlan(), Field(), 10)
+    with pytest.raises(ne.ResourceError, match="feed-forward's learning"):
+        check_condition(dynamic.params, dynamic.plant, FlexionPlan(speed_deg_s=0.001), Field(), 2)
+
+
+def test_a_flexion_that_fits_with_its_learning_still_runs(monkeypatch):
+    import neuroelbow as ne
+    from neuroelbow import engine
+
+    monkeypatch.setattr(engine, "available_memory_bytes", lambda: FAKE_AVAILABLE)
+    r = ne.flexion(speed_deg_s=20, amplitude_deg=70, trials=1)
+    assert r.run["feedforward"]["model"] == "dynamic" and r.run["results"]["mean_speed_deg_s"]["mean"] > 0
+
+
+def test_the_estimate_s_learning_term_grows_with_the_plan_s_steps():
+    import neuroelbow as ne
+    from neuroelbow import engine, feedforward
+
+    m = ne.Model()
+    dt, U = m.plant.dt, m.params.pool.n_units
+    learn = [feedforward.learning_bytes(m.params, n, dt) for n in (10 ** 6, 2 * 10 ** 6, 4 * 10 ** 6)]
+    assert 0 < learn[0] < learn[1] < learn[2]
+    # linear in the steps, ~1 kB per step (9 levels; measured ~1.0 kB, with a margin)
+    assert learn[2] - learn[1] == pytest.approx(2 * (learn[1] - learn[0]), rel=1e-6)
+    assert 1000 <= (learn[1] - learn[0]) / 10 ** 6 <= 2000
+    # one trial of a long plan: the learning dominates the estimate, and it grows with the steps
+    est = [engine.estimate_run_bytes(1, n, U, plan=True, learn_bytes=b)
+           for n, b in zip((10 ** 6, 2 * 10 ** 6), learn[:2])]
+    assert est == learn[:2] and est[0] > engine.estimate_run_bytes(1, 10 ** 6, U, plan=True)
+    # many trials: the time series dominate, and the estimate is what it was without the learning
+    assert engine.estimate_run_bytes(100, 10 ** 6, U, plan=True, learn_bytes=learn[0]) == \
+        engine.estimate_run_bytes(100, 10 ** 6, U, plan=True)
+    static = ne.Model({"controller": {"feedforward": "static"}})
+    assert feedforward.learning_bytes(static.params, 10 ** 6, dt) == 0
