@@ -57,8 +57,8 @@ from .io import OutputError, Terminated, check_out_dir, write_json_atomic
 from .params import ModelParams, ParameterError, bad_value
 from .study_chunks import ChunkPlan, iso_reference, default_chunk_trials, plan_chunks, run_chunk
 from .study_resume import done_chunks, read_meta, read_part, remove_stale_temporaries
-from .study_spec import (FLEX_UNITS, ISO_UNITS, NORMALISED_KEYS, STUDY_FORMAT, condition_nsteps,  # noqa: F401
-                         load_study, shared_models, study_models, validate_study)
+from .study_spec import (FLEX_UNITS, ISO_UNITS, NORMALISED_KEYS, STUDY_FORMAT,  # noqa: F401
+                         check_learning_memory, condition_model, condition_nsteps, flex_parts, load_study, shared_models, study_models, validate_study)
 from .study_tables import (add_sums, conditions_frame, fresh_dir, part_name, read_recording, read_sums,
                            read_table_file, recording_name, chunk_table, study_units, write_parquet, write_recording,
                            write_sums)
@@ -463,9 +463,10 @@ def _run_analyses(study, outp, resume, client, threads, progress, log) -> dict:
 
 def _check_chunk_memory(study, chunks, knob, named: bool) -> None:
     """Refuse, before anything is written, chunks whose time series would not fit in
-    this machine's available memory (what engine.run would refuse at run time),
-    naming what to change: the trial's length if one trial does not fit, else the
-    chunk's size (knob)."""
+    this machine's available memory (what engine.run would refuse at run time), or
+    whose feed-forward's learning would not (_learning_bytes), naming what to change:
+    the plans' length if the learning does not fit, the trial's length if one trial
+    does not, else the chunk's size (knob)."""
     from .engine import fmt_bytes
 
     nmax = max(condition_nsteps(study, c) for c in study["conditions"])
@@ -474,6 +475,9 @@ def _check_chunk_memory(study, chunks, knob, named: bool) -> None:
     if avail is None:
         return
     one = engine.estimate_run_bytes(1, nmax, n_units)
+    learn, learn_steps = _learning_bytes(study)
+    if learn >= one:  # the learning's arrays are freed before the chunk's are made: the larger is the peak
+        check_learning_memory(learn, learn_steps)
     if one > avail:
         what = "duration_s" if study["scenario"] == "isometric" else "the movement (amplitude_deg / speed_deg_s)"
         raise ParameterError(f"one trial of {nmax} steps needs about {fmt_bytes(one)} of memory, more than the "
@@ -489,6 +493,23 @@ def _check_chunk_memory(study, chunks, knob, named: bool) -> None:
             raise ParameterError(msg, name="chunk_trials", value=chunks.chunk_trials,
                                  what=msg.split(": ", 1)[1])
         raise ParameterError(msg)
+
+
+def _learning_bytes(study) -> tuple[int, int]:
+    """(bytes, steps): the peak of learning a flexion study's dynamic feed-forwards
+    (feedforward.learning_bytes) as a chunk learns them, together in batches of at
+    most FF_BATCH_STEPS plan steps, a longer plan alone (learn_plans_on_plants), and
+    its longest plan's steps; (0, 0) for an isometric study or with
+    controller.feedforward = "static"."""
+    if study["scenario"] != "flex":
+        return 0, 0
+    from .feedforward import FF_BATCH_STEPS, learning_bytes
+
+    conds = study["conditions"]
+    models = [condition_model(study, c) for c in conds]
+    steps = [flex_parts(study, c)[0].nsteps(m.plant.dt) for c, m in zip(conds, models)]
+    batch = min(FF_BATCH_STEPS, sum(steps))
+    return max(learning_bytes(m.params, max(n, batch), m.plant.dt) for m, n in zip(models, steps)), max(steps)
 
 
 @study_models

@@ -17,7 +17,7 @@ from pathlib import Path
 from . import registry
 from .checks import choice, integer, run_seed
 from .inputs import validate_flex_inputs, validate_isometric_inputs
-from .params import ModelParams, ParameterError, bad_value
+from .params import ModelParams, ParameterError, bad_value, compact
 
 
 STUDY_FORMAT = 1
@@ -363,10 +363,14 @@ def _check_conditions(study, conds, log) -> list:
     """Every condition checked (_check_condition) and normalised; two conditions that
     are the same once normalised (excitation = [5, 5.0]) are refused: their trials
     would repeat the same seeds.  Progress goes to log every VALIDATE_PROGRESS_S."""
+    from . import engine
+
     out, seen = [], {}
     t0 = last = None
+    # read once for all the conditions (a read of /proc/meminfo is ~0.2 ms)
+    avail = engine.available_memory_bytes() if study["scenario"] == "flex" else None
     for ci, c in enumerate(conds):
-        n = _check_condition(study, c)
+        n = _check_condition(study, c, avail)
         key = json.dumps(n, sort_keys=True)
         if key in seen:
             shown = ", ".join(f"{k}={v!r}" for k, v in n.items() if v is not None)
@@ -384,8 +388,10 @@ def _check_conditions(study, conds, log) -> list:
     return out
 
 
-def _check_condition(study, c) -> dict:
-    """One condition, validated as its scenario validates it; returns it normalised."""
+def _check_condition(study, c, avail: int | None = None) -> dict:
+    """One condition, validated as its scenario validates it; returns it normalised.
+    avail: the available memory (bytes) its feed-forward's learning must fit in
+    (None: read when needed)."""
     s = study["settings"]
     if study["scenario"] == "flex":
         i = validate_flex_inputs({"amplitude_deg": s["amplitude_deg"], "start_deg": s["start_deg"],
@@ -403,8 +409,11 @@ def _check_condition(study, c) -> dict:
         plan, fld = flex_parts(study, out)
         plan.validate(model.plant, s["window_s"])
         fld.validate()
+        from .feedforward import learning_bytes
         from .movement import check_inputs
 
+        n = plan.nsteps(model.plant.dt)
+        check_learning_memory(learning_bytes(model.params, n, model.plant.dt), n, avail)  # before check_inputs samples it
         check_inputs(model.params, model.plant, plan, fld)  # refuses what the muscles cannot carry
         return out
     i = validate_isometric_inputs({"excitation": c["excitation"], "target_mvc_pct": c["target_mvc_pct"],
@@ -453,6 +462,23 @@ def flex_parts(study, c):
     s = study["settings"]
     plan = FlexionPlan(speed_deg_s=c["speed_deg_s"], amplitude_deg=s["amplitude_deg"], start_deg=s["start_deg"])
     return plan, Field(c["field"], c["resistance_nm"], omega0_deg_s=s["field_omega0_deg_s"])
+
+
+def check_learning_memory(learn: int, steps: int, avail: int | None = None) -> None:
+    """Refuse (engine.ResourceError), in one line, a flexion study whose dynamic
+    feed-forward's learning (learn bytes: feedforward.learning_bytes, for plans of up
+    to steps) would not fit in the available memory (avail, bytes; None: read now,
+    engine.available_memory_bytes); nothing for learn = 0."""
+    from . import engine
+
+    if avail is None and learn:
+        avail = engine.available_memory_bytes()
+    if avail is not None and learn > avail:
+        raise engine.ResourceError(
+            f"the feed-forward's learning needs about {engine.fmt_bytes(learn)} of memory for this study (plans "
+            f"of up to {compact(steps)} steps), more than the {engine.fmt_bytes(avail)} available; give a faster "
+            f'speed_deg_s or a smaller amplitude_deg (shorter plans), or controller.feedforward = "static" '
+            f"(nothing learned)")
 
 
 def condition_nsteps(study, c) -> int:

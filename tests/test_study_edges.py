@@ -339,6 +339,28 @@ def test_a_chunk_that_cannot_fit_is_refused_naming_chunk_trials(tmp_path, monkey
     assert not out.exists()
 
 
+def test_a_flex_study_whose_feedforward_learning_cannot_fit_is_refused_before_it_samples_a_plan(
+        tmp_path, monkeypatch, capsys):
+    """40 deg at 0.001 deg/s: 40 M plan steps, whose learning (~50 GB) exceeds the 16 GB
+    "available" though one trial's time series (~4 GB) fits: refused while the study
+    is checked, before any plan is sampled or learned and before --out exists."""
+    from neuroelbow import engine, feedforward
+    from neuroelbow.flexion_plan import FlexionPlan
+
+    def boom(*a, **k):
+        raise AssertionError("a plan was sampled or learned before the memory check")
+
+    monkeypatch.setattr(engine, "available_memory_bytes", lambda: 16 * 10 ** 9)
+    monkeypatch.setattr(FlexionPlan, "sample", boom)
+    monkeypatch.setattr(feedforward, "learn_plan", boom)
+    (tmp_path / "s.toml").write_text('scenario = "flex"\ntrials = 2\nseed = 0\n[factors]\nspeed_deg_s = [0.001]\n')
+    out = tmp_path / "out"
+    assert main(["study", str(tmp_path / "s.toml"), "--out", str(out)]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert "feed-forward's learning" in line and "faster speed_deg_s" in line and "static" in line, line
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("extra, needle", [
     ({"duration_s": 1e12}, "shorten duration_s"),
     ({"factors": {"target_mvc_pct": [0.01]}}, ""),
