@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -119,7 +120,9 @@ def _load_model(args):
             raise
     mjcf = getattr(args, "mjcf", None)
     if mjcf is not None and not Path(mjcf).is_file():
-        raise UsageError(f"--mjcf {mjcf!r}: file does not exist")
+        raise UsageError(f"--mjcf {mjcf!r}" + (" is a directory, not an MJCF file" if Path(mjcf).is_dir() else
+                                               " is not a regular file" if os.path.exists(mjcf) else
+                                               ": file does not exist"))
     return Model(params, mjcf=mjcf)
 
 

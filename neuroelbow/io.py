@@ -93,6 +93,18 @@ def _label(name: str, given: str, label: str | None) -> str:
     return f"{name} {shown!r}"
 
 
+def _missing_directory(who: str, p: Path, parent: Path) -> str:
+    """Why an output's directory is missing, in the words of what the user gave: a
+    symlink to a place that does not exist, a file where a directory belongs, or
+    simply no such directory."""
+    if p.is_symlink():
+        return f"{who} is a symlink to {os.readlink(p)!r}, whose directory does not exist"
+    shown = p.parent if str(p.parent) else Path(".")
+    if os.path.lexists(shown) and not shown.is_dir():
+        return f"{who}: {str(shown)!r} is a file, not a directory"
+    return f"{who}: directory {str(shown)!r} does not exist"
+
+
 def check_output(path, name: str = "output", *, label: str | None = None) -> Path:
     """Check, before a run, that path can be written; return it as a Path.
 
@@ -108,8 +120,7 @@ def check_output(path, name: str = "output", *, label: str | None = None) -> Pat
         raise OutputError(f"{who} is a directory, not a file")
     parent = target.parent
     if not parent.is_dir():
-        shown = p.parent if str(p.parent) else Path(".")
-        raise OutputError(f"{who}: directory {str(shown)!r} does not exist")
+        raise OutputError(_missing_directory(who, p, parent))
     if os.path.lexists(target):
         try:
             st = os.stat(target)

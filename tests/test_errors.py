@@ -138,6 +138,8 @@ CASES = [
     (["isometric", "--target-mvc", "0.01"], "lies below the resting force"),
     (["flex", "--resistance", "100"], "needs more flexor torque than the muscle delivers"),
     (I + ["--mjcf", "gear0.xml"], "has gear 0"),
+    (I + ["--mjcf", "."], "--mjcf '.' is a directory, not an MJCF file"),
+    (I + ["--json", "arm.xml/x.json"], "--json 'arm.xml/x.json': 'arm.xml' is a file, not a directory"),
     (I + ["--mjcf", "gearsign.xml"], "must be positive (it flexes)"),
     (I + ["--mjcf", "slide.xml"], "it must be a hinge"),
     (I + ["--mjcf", "range.xml"], "must lie within 0..180 deg"),
@@ -366,3 +368,13 @@ def test_the_estimate_s_learning_term_grows_with_the_plan_s_steps():
         engine.estimate_run_bytes(100, 10 ** 6, U, plan=True)
     static = ne.Model({"controller": {"feedforward": "static"}})
     assert feedforward.learning_bytes(static.params, 10 ** 6, dt) == 0
+
+
+def test_a_dangling_symlink_output_says_where_it_leads(tmp_path, monkeypatch, capsys):
+    from neuroelbow.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    os.symlink("nothere/x.json", "dangling.json")
+    assert main(["isometric", "--excitation", "5", "--json", "dangling.json"]) == 2
+    assert capsys.readouterr().err.strip() == ("neuroelbow: error: --json 'dangling.json' is a symlink to "
+                                               "'nothere/x.json', whose directory does not exist")
