@@ -148,7 +148,8 @@ class Number:
         lo, hi = self.lo, self.hi
         if (lo is not None and (x <= lo if self.lo_open else x < lo)) or \
                 (hi is not None and (x >= hi if self.hi_open else x > hi)):
-            raise bad_value(name, x, "must be " + range_text(lo, hi, self.lo_open, self.hi_open))
+            unit = f" {self.unit}" if self.unit not in ("", "-") else ""
+            raise bad_value(name, x, "must be " + range_text(lo, hi, self.lo_open, self.hi_open) + unit)
         return x
 
 
@@ -206,9 +207,10 @@ class Choice:
 SEED_MAX = 2 ** 63 - 1
 
 
-def number(name: str, v, *, lo=None, hi=None, lo_open=False, hi_open=False) -> float:
-    """v as a finite float within the range, or ParameterError (see :class:`Number`)."""
-    return Number(lo, hi, lo_open, hi_open).check(name, v)
+def number(name: str, v, *, lo=None, hi=None, lo_open=False, hi_open=False, unit: str = "") -> float:
+    """v as a finite float within the range, or ParameterError (see :class:`Number`;
+    unit: what a refusal gives after the range, e.g. "must be > 0 s")."""
+    return Number(lo, hi, lo_open, hi_open, unit).check(name, v)
 
 
 def integer(name: str, v, *, lo: int | None = None, hi: int | None = None) -> int:

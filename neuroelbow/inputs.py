@@ -52,11 +52,11 @@ def validate_isometric_inputs(inputs: dict) -> dict:
     if exc is not None:
         out["excitation"] = numbers("excitation", exc, lo=0.0, hi=100.0)
     else:
-        out["target_mvc_pct"] = numbers("target_mvc_pct", tgt, lo=0.0, hi=100.0, lo_open=True, hi_open=True)
+        out["target_mvc_pct"] = numbers("target_mvc_pct", tgt, lo=0.0, hi=100.0, lo_open=True, hi_open=True, unit="%MVC")
     out["trials"] = integer("trials", inputs["trials"], lo=1)
     out["seed"] = run_seed(inputs["seed"])
-    out["duration_s"] = number("duration_s", inputs["duration_s"], lo=0.0, lo_open=True)
-    out["discard_s"] = number("discard_s", inputs["discard_s"], lo=0.0)
+    out["duration_s"] = number("duration_s", inputs["duration_s"], lo=0.0, lo_open=True, unit="s")
+    out["discard_s"] = number("discard_s", inputs["discard_s"], lo=0.0, unit="s")
     # the protocol checks the rest (discard < duration)
     IsometricProtocol(trials=out["trials"], duration_s=out["duration_s"], discard_s=out["discard_s"],
                       cv_method=out["cv_method"])
@@ -65,16 +65,16 @@ def validate_isometric_inputs(inputs: dict) -> dict:
 
 def _validate_flex_common(inputs: dict) -> dict:
     out = {**OPTIONAL_INPUTS, **inputs}
-    out["field_omega0_deg_s"] = number("field_omega0_deg_s", out["field_omega0_deg_s"], lo=0.0, lo_open=True)
-    out["window_s"] = number("window_s", out["window_s"], lo=0.1)
+    out["field_omega0_deg_s"] = number("field_omega0_deg_s", out["field_omega0_deg_s"], lo=0.0, lo_open=True, unit="deg/s")
+    out["window_s"] = number("window_s", out["window_s"], lo=0.1, unit="s")
     for k in ("attribution", "impedance"):
         out[k] = flag(k, out[k])
-    out["amplitude_deg"] = number("amplitude_deg", inputs["amplitude_deg"], lo=0.0, lo_open=True)
+    out["amplitude_deg"] = number("amplitude_deg", inputs["amplitude_deg"], lo=0.0, lo_open=True, unit="deg")
     out["start_deg"] = number("start_deg", inputs["start_deg"])
     choice("field", inputs["field"], FIELDS)
     if inputs["cocontraction_pct_mvc"] is not None:
         out["cocontraction_pct_mvc"] = number("cocontraction_pct_mvc", inputs["cocontraction_pct_mvc"],
-                                            lo=0.0, hi=100.0, hi_open=True)
+                                            lo=0.0, hi=100.0, hi_open=True, unit="%MVC")
     if inputs["feedback"] is not None:
         out["feedback"] = flag("feedback", inputs["feedback"])
     out["trials"] = integer("trials", inputs["trials"], lo=1)
@@ -93,7 +93,7 @@ def _no_level_without_a_field(name: str, levels, field: str) -> None:
 def validate_flex_inputs(inputs: dict) -> dict:
     _require(inputs, FLEX_INPUTS, "flex")
     out = _validate_flex_common(inputs)
-    out["speed_deg_s"] = number("speed_deg_s", inputs["speed_deg_s"], lo=0.0, lo_open=True)
+    out["speed_deg_s"] = number("speed_deg_s", inputs["speed_deg_s"], lo=0.0, lo_open=True, unit="deg/s")
     out["resistance_nm"] = number("resistance_nm", inputs["resistance_nm"], lo=0.0)
     _no_level_without_a_field("resistance_nm", [out["resistance_nm"]], out["field"])
     return out
@@ -102,7 +102,7 @@ def validate_flex_inputs(inputs: dict) -> dict:
 def validate_sweep_inputs(inputs: dict) -> dict:
     _require(inputs, SWEEP_INPUTS, "sweep")
     out = _validate_flex_common(inputs)
-    out["speeds_deg_s"] = numbers("speeds_deg_s", inputs["speeds_deg_s"], lo=0.0, lo_open=True)
+    out["speeds_deg_s"] = numbers("speeds_deg_s", inputs["speeds_deg_s"], lo=0.0, lo_open=True, unit="deg/s")
     out["resistances_nm"] = numbers("resistances_nm", inputs["resistances_nm"], lo=0.0)
     _no_level_without_a_field("resistances_nm", out["resistances_nm"], out["field"])
     return out
