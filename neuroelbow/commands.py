@@ -287,8 +287,9 @@ def cmd_sweep(args) -> int:
     model = _load_model(args)
     sw = api.sweep(model, speeds=args.speeds, resistances=args.resistances, **_flex_kwargs(args), record=cond,
                    progress=True)
-    print_result(sw.run)
-    _write_json(sw, out["--json"])
+    if sw.run["conditions"]:
+        _show_and_write_sweep(sw, out["--json"])
+    # else: stopped before any condition finished (the sweep's line said so): nothing to write
     if rec and sw.recorded is not None:
         _recorded(sw, rec)
     if out["--plot"] and sw.run["conditions"]:
@@ -304,6 +305,29 @@ def cmd_sweep(args) -> int:
     if sw.interrupted:
         return EXIT_SIGTERM if sw.interrupted == "SIGTERM" else EXIT_SIGINT
     return 0
+
+
+def _show_and_write_sweep(sw, path) -> None:
+    """A sweep's table and --json, with SIGINT / SIGTERM held: a signal that comes now
+    (every condition finished) marks the result partial and interrupted, and the file
+    is still written, whole; the sweep's one line says so."""
+    from .cluster import HeldSignals
+    from .scenarios import sweep_interrupted_line
+
+    held = HeldSignals().hold()
+    try:
+        print_result(sw.run)
+        if held.got and not sw.interrupted:
+            sw.run["partial"] = True
+        _write_json(sw, path)
+    finally:
+        held.release()
+    if held.got and not sw.interrupted:
+        import signal
+
+        sw.interrupted = "SIGINT" if held.got[0] == signal.SIGINT else "SIGTERM"
+        n = len(sw.run["conditions"])
+        _log(sweep_interrupted_line(sw.interrupted, n, n))
 
 
 def cmd_study(args) -> int:

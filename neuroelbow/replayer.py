@@ -99,7 +99,8 @@ def _replay_model(old: dict, notes: list) -> Model:
 def replay(source) -> ReplayResult:
     """Re-run a result (a path to a result JSON, or its dict) with its recorded inputs,
     parameters, MJCF content and seed, validated exactly as a new run, and compare
-    every number.  A partial sweep replays only its finished conditions.  A version
+    every number.  A partial sweep replays only its finished conditions (one that
+    holds none, stopped before any finished, is refused: nothing to replay).  A version
     difference alone is a note, not a difference."""
     if isinstance(source, (str, os.PathLike)):
         p = path_arg("replay", source)
@@ -126,6 +127,9 @@ def replay(source) -> ReplayResult:
     if not isinstance(old, dict) or old.get("scenario") not in _RUNNERS or "inputs" not in old or "params" not in old:
         raise ParameterError(f"replay: {where} has no scenario/inputs/params of a neuroelbow isometric, flex or "
                              f"sweep result")
+    if old["scenario"] == "sweep" and old.get("partial") and old.get("conditions") == []:
+        raise ParameterError(f"replay: {where} is a partial sweep that holds no finished condition (it was "
+                             f"interrupted before any finished): nothing to replay")
     notes = []
     try:
         model = _replay_model(old, notes)

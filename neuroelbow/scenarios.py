@@ -23,11 +23,13 @@ the version, so :func:`replay` re-runs exactly the same thing.  The command line
 
 from __future__ import annotations
 
+import signal
 import time
 
 import numpy as np
 
 from .checks import inputs_checked, integer, number
+from .cluster import HeldSignals
 from .io import Terminated
 from .isometric import IsometricProtocol, check_above_rest, check_protocol, run_isometric
 from .inputs import (OPTIONAL_INPUTS, validate_flex_inputs, validate_isometric_inputs,
@@ -212,7 +214,14 @@ def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0
     chunks; with them, condition by condition.  Every condition is checked before
     the first runs.  Ctrl-C or SIGTERM
     stops it: the result then holds the finished conditions, ``partial`` is true
-    and ``interrupted`` names the signal.  record=(speed, resistance) keeps trial 0
+    and ``interrupted`` names the signal, and log gets one line saying so
+    (:func:`sweep_interrupted_line`).  A signal that comes once a condition's trials
+    have all run keeps that condition: from the moment the last condition's trials
+    finish, a signal is only noted until the result is built, so the result then
+    holds every condition and is still marked partial.  A sweep stopped before any
+    condition finished holds none (``conditions`` is empty; the command line then
+    writes no file, and :func:`neuroelbow.replay` refuses such a result).
+    record=(speed, resistance) keeps trial 0
     of that condition for ``record``.  conditions: an explicit list of (speed,
     resistance) pairs to run instead of the full cross (replay of a partial sweep).
     progress: True for a bar on stderr, or a callable(fraction); log: a callable for
@@ -247,52 +256,79 @@ def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0
     done_sim = 0.0
     t0 = time.perf_counter()
     results, per_trials, kept, interrupted = [], [], None, None
-    if record is None and not inputs["attribution"] and not inputs["impedance"]:
-        # the study engine: every condition's trials in one batch (chunks of trials
-        # across conditions), the same trials as run_flexion runs one by one
-        results, per_trials, interrupted = _sweep_by_study(model, run_model, inputs, conds, parts, bar, total, log)
-        conds = []  # done
+    # SIGINT / SIGTERM only noted, not raised, once the results are all in memory and
+    # while the result is built from them: a signal then cannot lose finished conditions
+    held = HeldSignals()
     try:
-        # every condition's feed-forward learned together (one compiled call over the
-        # cores per round for all their plans' runs); run_flexion then finds each
-        learn_feedforwards([(run_model.params, run_model.plant, *parts[c]) for c in conds])
-        for n, c in enumerate(conds):
-            plan, fld = parts[c]
-            keep = record is not None and c == record
-            with inputs_checked():
-                r, per, res = run_flexion(run_model.params, run_model.plant, plan, fld, trials=inputs["trials"],
-                                          seed=inputs["seed"], detail_trial=0 if keep else -1,
-                                          window_s=inputs["window_s"], attribute=inputs["attribution"],
-                                          probe_impedance=inputs["impedance"],
-                                          progress=lambda f, d=done_sim, p=plan: bar.to(d + f * p.duration_s))
-            _warn_untracked(per, plan, fld, log)
-            if keep:
-                kept = res
-            ff = r.pop("feedforward")
-            results.append({"speed_deg_s": c[0], "resistance_nm": c[1], "results": r, "feedforward": ff})
-            per_trials.append(per)
-            done_sim += plan.duration_s
-            if log:
-                el = time.perf_counter() - t0
-                log(f"sweep: {n + 1}/{len(conds)} conditions ({c[0]:g} deg/s, {c[1]:g}) done, {el:.0f} s elapsed, "
-                    f"~{el / done_sim * (total - done_sim):.0f} s left")
-    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM through neuroelbow.io.Terminated
-        interrupted = "SIGTERM" if isinstance(e, Terminated) else "SIGINT"
-        if log:
-            log(f"sweep: interrupted ({interrupted}) after {len(results)} of {len(conds)} conditions; keeping those")
+        if record is None and not inputs["attribution"] and not inputs["impedance"]:
+            # the study engine: every condition's trials in one batch (chunks of trials
+            # across conditions), the same trials as run_flexion runs one by one
+            results, per_trials, interrupted = _sweep_by_study(model, run_model, inputs, conds, parts, bar, total,
+                                                               log, held)
+        else:
+            try:
+                # every condition's feed-forward learned together (one compiled call over the
+                # cores per round for all their plans' runs); run_flexion then finds each
+                learn_feedforwards([(run_model.params, run_model.plant, *parts[c]) for c in conds])
+                for n, c in enumerate(conds):
+                    plan, fld = parts[c]
+                    keep = record is not None and c == record
+                    with inputs_checked():
+                        r, per, res = run_flexion(run_model.params, run_model.plant, plan, fld,
+                                                  trials=inputs["trials"], seed=inputs["seed"],
+                                                  detail_trial=0 if keep else -1, window_s=inputs["window_s"],
+                                                  attribute=inputs["attribution"],
+                                                  probe_impedance=inputs["impedance"],
+                                                  progress=lambda f, d=done_sim, p=plan: bar.to(d + f * p.duration_s))
+                    if keep:
+                        kept = res
+                    ff = r.pop("feedforward")
+                    results.append({"speed_deg_s": c[0], "resistance_nm": c[1], "results": r, "feedforward": ff})
+                    per_trials.append(per)
+                    _warn_untracked(per, plan, fld, log)
+                    done_sim += plan.duration_s
+                    if log:
+                        el = time.perf_counter() - t0
+                        log(f"sweep: {n + 1}/{len(conds)} conditions ({c[0]:g} deg/s, {c[1]:g}) done, "
+                            f"{el:.0f} s elapsed, ~{el / done_sim * (total - done_sim):.0f} s left")
+                held.hold()
+            except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM through neuroelbow.io.Terminated
+                held.hold()
+                interrupted = _signal_name(e)
+        held.hold()  # (already, unless the study engine ran)
+        ctl = run_model.params.controller
+        out = {"scenario": "sweep", "seed": inputs["seed"], "trials": inputs["trials"], "speeds_deg_s": speeds,
+               "resistances_nm": levels, "field": inputs["field"], "feedback": ctl.feedback,
+               "amplitude_deg": inputs["amplitude_deg"], "start_deg": inputs["start_deg"],
+               "cocontraction_pct_mvc": ctl.cocontraction_pct_mvc, "window_s": inputs["window_s"],
+               "partial": interrupted is not None,
+               "conditions": results, "wall_time_s": time.perf_counter() - t0}
+        out.update(inputs=inputs, **run_meta(model))
     finally:
         bar.close()
-    ctl = run_model.params.controller
-    out = {"scenario": "sweep", "seed": inputs["seed"], "trials": inputs["trials"], "speeds_deg_s": speeds,
-           "resistances_nm": levels, "field": inputs["field"], "feedback": ctl.feedback,
-           "amplitude_deg": inputs["amplitude_deg"], "start_deg": inputs["start_deg"],
-           "cocontraction_pct_mvc": ctl.cocontraction_pct_mvc, "window_s": inputs["window_s"],
-           "partial": interrupted is not None,
-           "conditions": results, "wall_time_s": time.perf_counter() - t0}
-    out.update(inputs=inputs, **run_meta(model))
+        held.release()
+    if interrupted is None and held.got:  # it came while the results were summed up: all are kept
+        interrupted = "SIGINT" if held.got[0] == signal.SIGINT else "SIGTERM"
+        out["partial"] = True
+    if interrupted is not None and log:
+        log(sweep_interrupted_line(interrupted, len(results), len(conds)))
     return SweepResult(run=out, model=model, raw=kept, condition_trials=per_trials,
                        recorded=record if kept is not None else None,
                        plan=parts[record][0] if record is not None else None, interrupted=interrupted)
+
+
+def _signal_name(e: KeyboardInterrupt) -> str:
+    return "SIGTERM" if isinstance(e, Terminated) else "SIGINT"
+
+
+def sweep_interrupted_line(signal_name: str, finished: int, total: int) -> str:
+    """The one line an interrupted sweep logs: which signal, and how many of its
+    conditions finished (and are kept, marked partial) or that none did (none kept)."""
+    if finished == 0:
+        return (f"sweep: interrupted ({signal_name}) before any of its {total} condition(s) finished; "
+                f"nothing is kept")
+    return (f"sweep: interrupted ({signal_name}) after {finished} of {total} condition(s) finished; "
+            f"keeping those, marked partial")
 
 
 def _show_pair(p) -> str:
@@ -335,9 +371,13 @@ def _cell(name, v):
     return int(v) if name in _INT_MEASURES else float(v)
 
 
-def _sweep_by_study(model, run_model, inputs, conds, parts, bar, total, log):
+def _sweep_by_study(model, run_model, inputs, conds, parts, bar, total, log, held):
     """A sweep's conditions as one study (neuroelbow.study): (results, per-trial lists,
-    interrupted), the finished conditions only when interrupted."""
+    interrupted), the finished conditions only when interrupted.  held (a
+    cluster.HeldSignals) starts holding SIGINT / SIGTERM the moment the last
+    condition's trials have run (before its "done" line is logged), or as soon as an
+    interrupted study returns, so the summaries of the finished conditions are made
+    whatever comes then; the study itself logs nothing (the sweep says what it did)."""
     from . import study as S
     from .movement import BAND_COLUMNS, BAND_KEY, MEASURE_KEYS, condition_measures, summarize
     from .measures import SPEED_BANDS_HZ
@@ -355,21 +395,27 @@ def _sweep_by_study(model, run_model, inputs, conds, parts, bar, total, log):
     done_sim, t0 = [0.0], time.perf_counter()
 
     def finished(cols):  # one line per finished condition, as the condition-by-condition sweep logs
+        now_done = []
         for ci in cols["condition"]:
             left[ci] -= 1
-            if left[ci] == 0 and log:
-                c = conds[ci]
-                done_sim[0] += parts[c][0].duration_s
+            if left[ci] == 0:
+                now_done.append(ci)
+        if not any(left.values()):
+            held.hold()  # every trial has run: from here a signal keeps them all
+        for ci in now_done:
+            c = conds[ci]
+            done_sim[0] += parts[c][0].duration_s
+            if log:
                 el = time.perf_counter() - t0
-                n = sum(v == 0 for v in left.values())
-                log(f"sweep: {n}/{len(conds)} conditions ({c[0]:g} deg/s, {c[1]:g}) done, {el:.0f} s elapsed, "
-                    f"~{el / done_sim[0] * (total - done_sim[0]):.0f} s left")
+                n = sum(v == 0 for v in left.values()) - (len(now_done) - 1 - now_done.index(ci))
+                log(f"sweep: {n}/{len(conds)} conditions ({c[0]:g} deg/s, {c[1]:g}) done, "
+                    f"{el:.0f} s elapsed, ~{el / done_sim[0] * (total - done_sim[0]):.0f} s left")
 
     # one build for the run and the summary below: each condition's feed-forward (in
     # its inputs) is read back from the study's models, not learned again on run_model's plant
     with S.shared_models():
-        res = S.run_study(study, progress=lambda f: bar.to(f * total), log=log, on_chunk=finished,
-                          keep_windows=True)
+        res = S.run_study(study, progress=lambda f: bar.to(f * total), on_chunk=finished, keep_windows=True)
+        held.hold()  # (already, if every condition finished)
         bar.close()
         results, per_trials = [], []
         t = res.trials

@@ -22,6 +22,8 @@ FILES = {
     "noflexor.xml": None,  # the packaged MJCF with the flexor renamed (made below)
     "notrrd.rrd": "hello",
     "result.json": '{"scenario": "isometric"}',
+    # a sweep the Python API returned, stopped before any condition finished (the command line writes none)
+    "emptysweep.json": '{"scenario": "sweep", "inputs": {}, "params": {}, "partial": true, "conditions": []}',
     "one.toml": "[pool]\nn_units = 1\n",
     "sing.toml": "[muscle]\nsigma = 1e-9\nf_ecc = 10\n",
     "st_factor.toml": 'scenario = "flex"\ntrials = 2\nseed = 0\n[factors]\nspeeds = [5]\n',
@@ -113,6 +115,7 @@ CASES = [
     (["replay", "missing.json"], "does not exist"),
     (["replay", "bad.toml"], "is not a neuroelbow result JSON"),
     (["replay", "result.json"], "has no scenario/inputs/params"),
+    (["replay", "emptysweep.json"], "is a partial sweep that holds no finished condition"),
     (["view", "missing.rrd"], "does not exist"),
     (["view", "notrrd.rrd"], "is not a rerun recording"),
     (["view", "."], "is not a file"),

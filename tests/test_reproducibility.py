@@ -95,6 +95,104 @@ def test_interrupted_sweep_keeps_finished_conditions(tmp_path, sig, status):
     assert not [f for f in os.listdir(tmp_path) if f.endswith((".tmp", ".probe"))]
 
 
+SWEEP6 = ["sweep", "--speeds", "5,10", "--resistances", "0,0.5,1", "--amplitude", "20", "--window", "1",
+          "--trials", "2"]
+
+
+@pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
+def test_sweep_interrupted_once_its_conditions_are_done_keeps_them_all(tmp_path, sig, status):
+    """The sweep through the study engine (no --rrd): a signal the moment stderr says
+    "6/6 conditions ... done" lost every condition (the summaries, tables and JSON were
+    still to come: no file, "neuroelbow: interrupted").  Now the six are written, marked
+    partial, and stderr has one line about the sweep (no study, no --resume)."""
+    env = dict(os.environ, RERUN_ANALYTICS="false")
+    (tmp_path / "static.toml").write_text('[controller]\nfeedforward = "static"\n')
+    proc = subprocess.Popen([sys.executable, "-m", "neuroelbow.cli", *SWEEP6, "--params", "static.toml",
+                             "--json", "s.json"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline, seen = time.time() + 300, []
+    while time.time() < deadline:
+        line = proc.stderr.readline()
+        seen.append(line)
+        if "6/6 conditions" in line or not line:
+            break
+    assert "6/6 conditions" in seen[-1], "".join(seen)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == status, err
+    d = json.loads((tmp_path / "s.json").read_text())
+    assert d["partial"] is True and len(d["conditions"]) == 6
+    name = "SIGINT" if sig == signal.SIGINT else "SIGTERM"
+    assert err.splitlines() == [f"sweep: interrupted ({name}) after 6 of 6 condition(s) finished; keeping those, "
+                                f"marked partial"], err
+    assert not [f for f in os.listdir(tmp_path) if f.endswith((".tmp", ".probe"))]
+
+
+@pytest.mark.parametrize("where, sig, status", [("neuroelbow.movement.condition_measures", signal.SIGINT, 130),
+                                                ("neuroelbow.report.print_result", signal.SIGTERM, 143)],
+                         ids=["summing-up", "printing"])
+def test_sweep_signal_after_its_trials_ran_keeps_every_condition(tmp_path, monkeypatch, capsys, where, sig, status):
+    """A real signal while the finished conditions are summed up (their measures and
+    spectra) or printed: the result holds all of them, bit for bit those of the
+    uninterrupted run, marked partial, and the exit status names the signal."""
+    import importlib
+
+    import neuroelbow as ne
+    from neuroelbow.cli import main
+
+    mod, name = where.rsplit(".", 1)
+    mod = importlib.import_module(mod)
+    orig, sent = getattr(mod, name), []
+
+    def signalled(*a, **k):
+        if not sent:
+            sent.append(1)
+            signal.raise_signal(sig)
+        return orig(*a, **k)
+
+    monkeypatch.setattr(mod, name, signalled)
+    monkeypatch.chdir(tmp_path)
+    capsys.readouterr()
+    assert main([*SWEEP6[:4], "0,1", *SWEEP6[5:], "--json", "s.json"]) == status
+    err = capsys.readouterr().err
+    assert sent
+    lines = [x for x in err.splitlines() if " done, " not in x]  # all but the progress lines
+    assert lines == [f"sweep: interrupted ({sig.name}) after 4 of 4 condition(s) finished; keeping those, "
+                     f"marked partial"], err
+    d = json.loads((tmp_path / "s.json").read_text())
+    assert d["partial"] is True
+    monkeypatch.setattr(mod, name, orig)
+    whole = ne.sweep(speeds=[5, 10], resistances=[0, 1], amplitude_deg=20, window_s=1, trials=2)
+    assert d["conditions"] == json.loads(json.dumps(whole.run["conditions"]))
+
+
+def test_sweep_interrupted_before_any_condition_finished_writes_nothing(tmp_path, monkeypatch, capsys):
+    """Ctrl-C during the sweep's one batch, before any condition finished: it wrote a
+    JSON of "conditions": [] (which replay then refused with a puzzling message) and
+    said "study: interrupted ...; --resume continues", which a sweep has not.  Now: one
+    line about the sweep, no file; replay refuses such a result (from the Python API)
+    in one line saying it holds no finished condition."""
+    import neuroelbow as ne
+    import neuroelbow.study as S
+    from neuroelbow.cli import main
+
+    def stopped(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(S, "run_chunk", stopped)
+    monkeypatch.chdir(tmp_path)
+    capsys.readouterr()
+    assert main([*SWEEP6[:4], "0,1", *SWEEP6[5:], "--json", "s.json"]) == 130
+    r = capsys.readouterr()
+    assert r.err.splitlines() == ["sweep: interrupted (SIGINT) before any of its 4 condition(s) finished; "
+                                  "nothing is kept"], r.err
+    assert not (tmp_path / "s.json").exists() and r.out == ""
+    sw = ne.sweep(speeds=[10], resistances=[0], amplitude_deg=20, window_s=1, trials=2)
+    assert sw.partial and sw.interrupted == "SIGINT" and sw.run["conditions"] == []
+    with pytest.raises(ne.ParameterError, match="holds no finished condition"):
+        ne.replay(sw.run)
+
+
 def test_json_written_atomically_and_never_with_nan(tmp_path, monkeypatch):
     target = tmp_path / "out.json"
     target.write_text('{"old": true}')
