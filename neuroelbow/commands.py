@@ -341,9 +341,7 @@ def cmd_study(args) -> int:
     res = run_study(study, args.out, resume=args.resume, scheduler=args.scheduler, chunk_trials=args.chunk_trials,
                     progress=True, log=_log)
     t = res.run["timings"]
-    if res.interrupted:
-        print(f"study interrupted ({res.interrupted}): {t['chunks_run'] + t['chunks_resumed']} of "
-              f"{res.run['n_chunks']} chunk(s) written to {args.out}/parts; continue with --resume")
+    if res.interrupted:  # run_study's log said so, in one line on stderr
         return EXIT_SIGTERM if res.interrupted == "SIGTERM" else EXIT_SIGINT
     c = res.conditions
     keep = [k for k in c.columns if k in ("condition", "n_trials") or not k.endswith("_sd")][:14]

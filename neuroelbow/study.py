@@ -352,9 +352,12 @@ def run_study(study, out=None, *, resume: bool = False, scheduler=None, chunk_tr
         interrupted = "SIGINT" if held.got[0] == signal.SIGINT else "SIGTERM"
     if interrupted is None:
         held.release()
-    if interrupted is not None and log:
-        log(f"study: interrupted ({interrupted}); {len(done) + len(stats)} of {len(chunks)} chunk(s) are "
-            f"written; --resume continues")
+    if interrupted is not None and log:  # the one line an interrupted study says (the command line adds none)
+        n_done = len(done) + len(stats)
+        log(f"study: interrupted ({interrupted}); {n_done} of {len(chunks)} chunk(s) are written to "
+            f"{outp / 'parts'}; --resume continues" if outp is not None else
+            f"study: interrupted ({interrupted}) after {n_done} of {len(chunks)} chunk(s); the result holds "
+            f"their trials")
     elapsed = time.perf_counter() - t_start
     steps = sum(s["trial_steps"] for s in stats)
     run_s = t_compute if t_compute is not None else elapsed - cluster_s

@@ -184,12 +184,17 @@ def test_killed_study_resumes_to_the_uninterrupted_tables(tmp_path, sig, one_bui
     p = _cli("study", "s.toml", "--out", "out", "--chunk-trials", "1", cwd=tmp_path)
     parts = _wait_for_parts(out, 2, p)
     p.send_signal(sig)
-    _, err = p.communicate(timeout=120)
+    stdout, err = p.communicate(timeout=120)
     assert p.returncode == (-9 if sig == signal.SIGKILL else 143), err
     kept = {q.name: q.stat().st_mtime_ns for q in (out / "parts").glob("chunk-*.parquet")}
     assert 2 <= len(kept) < 16 and not (out / "trials.parquet").exists()
     if sig == signal.SIGTERM:
         assert "interrupted" in json.loads((out / "study.json").read_text())["status"]
+        # said once, on stderr (stdout repeated it): how many chunks are written, where, and --resume
+        assert "interrupted" not in stdout, stdout
+        said = [x for x in err.splitlines() if "interrupted" in x]
+        assert said == [f"study: interrupted (SIGTERM); {len(kept)} of 16 chunk(s) are written to "
+                        f"{os.path.join('out', 'parts')}; --resume continues"], err
     res = S.run_study(study, out, resume=True)
     assert res.run["timings"]["chunks_resumed"] == len(kept)
     assert res.run["timings"]["chunks_run"] == 16 - len(kept)
