@@ -100,9 +100,20 @@ def validate_flex_inputs(inputs: dict) -> dict:
 
 
 def validate_sweep_inputs(inputs: dict) -> dict:
+    """A sweep's inputs; its speeds and resistances each distinct (a repeated one would
+    run the same conditions twice, which a study refuses too)."""
     _require(inputs, SWEEP_INPUTS, "sweep")
     out = _validate_flex_common(inputs)
-    out["speeds_deg_s"] = numbers("speeds_deg_s", inputs["speeds_deg_s"], lo=0.0, lo_open=True, unit="deg/s")
-    out["resistances_nm"] = numbers("resistances_nm", inputs["resistances_nm"], lo=0.0)
+    out["speeds_deg_s"] = _distinct("speeds_deg_s", numbers("speeds_deg_s", inputs["speeds_deg_s"], lo=0.0,
+                                                            lo_open=True, unit="deg/s"))
+    out["resistances_nm"] = _distinct("resistances_nm", numbers("resistances_nm", inputs["resistances_nm"], lo=0.0))
     _no_level_without_a_field("resistances_nm", out["resistances_nm"], out["field"])
     return out
+
+
+def _distinct(name: str, xs: list[float]) -> list[float]:
+    again = next((x for i, x in enumerate(xs) if x in xs[:i]), None)
+    if again is not None:
+        raise bad_value(name, again, "is given twice: give each value once (it would run the same conditions "
+                        "twice)")
+    return xs

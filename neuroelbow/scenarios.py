@@ -290,7 +290,7 @@ def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0
                     if log:
                         el = time.perf_counter() - t0
                         log(f"sweep: {n + 1}/{len(conds)} conditions ({c[0]:g} deg/s, {c[1]:g}) done, "
-                            f"{el:.0f} s elapsed, ~{el / done_sim * (total - done_sim):.0f} s left")
+                            f"{el:.0f} s elapsed, ~{time_left(el, done_sim, total)} s left")
                 held.hold()
             except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM through neuroelbow.io.Terminated
                 held.hold()
@@ -329,6 +329,11 @@ def sweep_interrupted_line(signal_name: str, finished: int, total: int) -> str:
                 f"nothing is kept")
     return (f"sweep: interrupted ({signal_name}) after {finished} of {total} condition(s) finished; "
             f"keeping those, marked partial")
+
+
+def time_left(elapsed: float, done: float, total: float) -> str:
+    """The progress line's time left, in whole seconds, never negative (nor "-0")."""
+    return f"{max(0.0, elapsed / done * (total - done)) if done > 0 else 0.0:.0f}"
 
 
 def _show_pair(p) -> str:
@@ -409,7 +414,7 @@ def _sweep_by_study(model, run_model, inputs, conds, parts, bar, total, log, hel
                 el = time.perf_counter() - t0
                 n = sum(v == 0 for v in left.values()) - (len(now_done) - 1 - now_done.index(ci))
                 log(f"sweep: {n}/{len(conds)} conditions ({c[0]:g} deg/s, {c[1]:g}) done, "
-                    f"{el:.0f} s elapsed, ~{el / done_sim[0] * (total - done_sim[0]):.0f} s left")
+                    f"{el:.0f} s elapsed, ~{time_left(el, done_sim[0], total)} s left")
 
     # one build for the run and the summary below: each condition's feed-forward (in
     # its inputs) is read back from the study's models, not learned again on run_model's plant

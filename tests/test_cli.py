@@ -146,6 +146,16 @@ def test_flex_and_sweep_json_shape(tmp_path, monkeypatch, capsys):
     assert (tmp_path / "s.png").stat().st_size > 1000
 
 
+def test_sweep_time_left_is_never_negative():
+    """The progress line's time left: a sweep whose conditions were counted past its
+    total (a repeated speed, refused now) printed "~-1 s left"; rounding would print "-0"."""
+    from neuroelbow.scenarios import time_left
+
+    assert time_left(3.0, 10.0, 5.0) == "0"
+    assert time_left(3.0, 10.000000000000002, 10.0) == "0"
+    assert time_left(4.0, 2.0, 5.0) == "6" and time_left(1.0, 0.0, 5.0) == "0"
+
+
 @pytest.mark.parametrize("args, needle", [
     (["flex", "--speed", "0"], "--speed"),
     (["flex", "--speed", "5", "--start", "120", "--amplitude", "40"], "joint range"),

@@ -100,6 +100,8 @@ CASES = [
     (["sweep", "--speeds", "5,,10"], "not a comma-separated list"),
     (["sweep", "--speeds", "5,-1"], "must be > 0"),
     (["sweep", "--resistances", "0,x"], "is not a number"),
+    (["sweep", "--speeds", "5,5"], "--speeds 5 is given twice"),  # it ran the condition twice, "~-1 s left"
+    (["sweep", "--resistances", "0,1,0"], "--resistances 0 is given twice"),
     (["study", "missing.toml", "--out", "o"], "file does not exist"),
     (["study", "bad.toml", "--out", "o"], "not valid TOML"),
     (["study", "st_factor.toml", "--out", "o"], "unknown factor(s) speeds"),
