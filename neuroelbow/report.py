@@ -156,7 +156,9 @@ def flex_table(run: dict, level_unit: str = "N m") -> str:
     rows = [_flex_header(level_unit)]
     for c in run["conditions"]:
         rows.append(_flex_row(c["speed_deg_s"], c["resistance_nm"], run["field"], c["results"]))
-        rows += _attribution_lines(f"{c['speed_deg_s']:g} deg/s, {c['resistance_nm']:g}:", c["results"])
+        level = (f"{c['resistance_nm']:g}" if level_unit in ("", "-") else
+                 f"{c['resistance_nm']:g} {level_unit}")
+        rows += _attribution_lines(f"{c['speed_deg_s']:g} deg/s, {level}:", c["results"])
     if run.get("partial"):
         rows.append(f"(partial: {len(run['conditions'])} finished condition(s))")
     return "\n".join(rows)

@@ -289,7 +289,7 @@ def sweep(model: Model | None = None, *, speeds=(5.0, 10.0), resistances=(0.0, 0
                     done_sim += plan.duration_s
                     if log:
                         el = time.perf_counter() - t0
-                        log(f"sweep: {n + 1}/{len(conds)} conditions ({c[0]:g} deg/s, {c[1]:g}) done, "
+                        log(f"sweep: {n + 1}/{len(conds)} conditions ({condition_label(c, inputs['field'])}) done, "
                             f"{el:.0f} s elapsed, ~{time_left(el, done_sim, total)} s left")
                 held.hold()
             except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM through neuroelbow.io.Terminated
@@ -329,6 +329,16 @@ def sweep_interrupted_line(signal_name: str, finished: int, total: int) -> str:
                 f"nothing is kept")
     return (f"sweep: interrupted ({signal_name}) after {finished} of {total} condition(s) finished; "
             f"keeping those, marked partial")
+
+
+def condition_label(c, kind: str) -> str:
+    """A sweep condition as the terminal shows it: "10 deg/s, 1 N m", the level in its
+    field kind's unit (neuroelbow.fields: N m for load and coulomb, N m s/rad viscous,
+    N m/rad elastic)."""
+    from .fields import field_kind
+
+    unit = field_kind(kind).level_unit
+    return f"{c[0]:g} deg/s, {c[1]:g}" + ("" if unit in ("", "-") else f" {unit}")
 
 
 def time_left(elapsed: float, done: float, total: float) -> str:
@@ -413,7 +423,7 @@ def _sweep_by_study(model, run_model, inputs, conds, parts, bar, total, log, hel
             if log:
                 el = time.perf_counter() - t0
                 n = sum(v == 0 for v in left.values()) - (len(now_done) - 1 - now_done.index(ci))
-                log(f"sweep: {n}/{len(conds)} conditions ({c[0]:g} deg/s, {c[1]:g}) done, "
+                log(f"sweep: {n}/{len(conds)} conditions ({condition_label(c, inputs['field'])}) done, "
                     f"{el:.0f} s elapsed, ~{time_left(el, done_sim[0], total)} s left")
 
     # one build for the run and the summary below: each condition's feed-forward (in

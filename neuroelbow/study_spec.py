@@ -59,7 +59,9 @@ TRIALS_PER_CORE = 16
 ISO_UNITS = registry.units("isometric", study=True)
 FLEX_UNITS = registry.units("flex", study=True)
 FLEX_CONDITION_UNITS = registry.units("flex", per="condition", study=True)
-FACTOR_UNITS = {"speed_deg_s": "deg/s", "resistance_nm": "N m (load, coulomb) or N m s/rad (viscous)",
+FACTOR_UNITS = {"speed_deg_s": "deg/s",
+                # each field kind's level unit (neuroelbow.fields; tests/test_study.py checks them all)
+                "resistance_nm": "N m (load, coulomb), N m s/rad (viscous) or N m/rad (elastic)",
                 "field": "name", "cocontraction_pct_mvc": "% MVC", "param_set": "name", "excitation": "0..100",
                 "target_mvc_pct": "% MVC", "condition": "index", "trial": "index within the condition",
                 "seed": "run seed", "stream": "engine stream (key = SeedSequence(seed, spawn_key=(stream, trial)))"}

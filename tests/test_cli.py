@@ -146,6 +146,20 @@ def test_flex_and_sweep_json_shape(tmp_path, monkeypatch, capsys):
     assert (tmp_path / "s.png").stat().st_size > 1000
 
 
+def test_sweep_condition_labels_carry_the_fields_unit(tmp_path, monkeypatch, capsys):
+    """The terminal's condition labels (progress lines on stderr, the measure lines under
+    the table) gave the level without its unit ("10 deg/s, 0.5: ..."); it is the field's."""
+    from neuroelbow.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    capsys.readouterr()
+    assert main(["sweep", "--speeds", "10", "--resistances", "0.5", "--field", "viscous", "--amplitude", "20",
+                 "--window", "1", "--trials", "1"]) == 0
+    r = capsys.readouterr()
+    assert "1/1 conditions (10 deg/s, 0.5 N m s/rad) done" in r.err, r.err
+    assert "  10 deg/s, 0.5 N m s/rad: SD of speed" in r.out, r.out
+
+
 def test_sweep_time_left_is_never_negative():
     """The progress line's time left: a sweep whose conditions were counted past its
     total (a repeated speed, refused now) printed "~-1 s left"; rounding would print "-0"."""

@@ -131,6 +131,18 @@ def one_build():
         yield
 
 
+def test_resistance_unit_names_every_field_kinds_unit():
+    """The tables' unit of resistance_nm named load, coulomb and viscous, not the elastic
+    field's N m/rad: every field kind with a level has its name and unit there."""
+    from neuroelbow.fields import FIELD_KINDS
+    from neuroelbow.study_spec import FACTOR_UNITS
+
+    unit = FACTOR_UNITS["resistance_nm"]
+    for k in FIELD_KINDS.values():
+        if k.name != "none":
+            assert k.name in unit and f"{k.level_unit} (" in unit, (k.name, k.level_unit, unit)
+
+
 def test_tables_are_written_with_units_and_replay_is_identical(tmp_path, flex_study, flex_local, one_build):
     import pyarrow.parquet as pq
 
