@@ -353,6 +353,46 @@ def cmd_study(args) -> int:
     return 0
 
 
+def _compare_runs(path):
+    """The runs {name: result} of an isometric --compare JSON, else None (a file that
+    is not one, or cannot be read: replay says why)."""
+    import json
+
+    try:
+        old = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    if isinstance(old, dict) and old.get("scenario") == "isometric_compare" and isinstance(old.get("runs"), dict):
+        return old["runs"]
+    return None
+
+
+def _replay_compare(path, runs: dict, out) -> int:
+    """replay of an isometric --compare JSON: each run replayed and compared; --json
+    writes the replayed runs in the same form."""
+    from .io import write_json_atomic
+    from .replayer import replay
+
+    new, diffs = {}, []
+    for name, run in runs.items():
+        print(f"--- {name}")
+        rep = replay(run)
+        for n in rep.notes:
+            _log(f"replay: note: {name}: {n}")
+        print_result(rep.result.run)
+        new[name] = rep.result.run
+        diffs += [f"runs[{name!r}]{d}" for d in rep.diffs]  # replay's paths: ".key[i].key: old vs new"
+    if out["--json"]:
+        write_json_atomic(out["--json"], {"scenario": "isometric_compare", "version": __version__, "runs": new},
+                          name="--json")
+        print(f"wrote {out['--json']}")
+    if diffs:
+        print(f"replay DIFFERS from {path} in {len(diffs)} value(s); first: {diffs[0]}")
+        return 1
+    print(f"replay identical to {path} ({len(runs)} runs; every number, bit for bit)")
+    return 0
+
+
 def cmd_replay(args) -> int:
     from .replayer import replay
 
@@ -384,6 +424,9 @@ def cmd_replay(args) -> int:
         return 0
 
     out = _check_io(args, {"--json": args.json}, {"the replayed file": args.file})
+    runs = _compare_runs(args.file)
+    if runs is not None:
+        return _replay_compare(args.file, runs, out)
     rep = replay(args.file)
     for n in rep.notes:
         _log(f"replay: note: {n}")

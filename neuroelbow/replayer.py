@@ -124,6 +124,10 @@ def replay(source) -> ReplayResult:
     else:
         raise bad_value("replay", source, "must be a result JSON's path or its dict (a study's directory: "
                         "neuroelbow.replay_study)")
+    if isinstance(old, dict) and old.get("scenario") == "isometric_compare" and isinstance(old.get("runs"), dict):
+        raise ParameterError(f"replay: {where} is an isometric --compare result of {len(old['runs'])} runs: "
+                             f"replay each ([replay(run) for run in result['runs'].values()]; `neuroelbow "
+                             f"replay` does)")
     if not isinstance(old, dict) or old.get("scenario") not in _RUNNERS or "inputs" not in old or "params" not in old:
         raise ParameterError(f"replay: {where} has no scenario/inputs/params of a neuroelbow isometric, flex or "
                              f"sweep result")

@@ -208,3 +208,24 @@ def test_json_written_atomically_and_never_with_nan(tmp_path, monkeypatch):
         write_json_atomic(target, {"new": 1.0})
     assert json.loads(target.read_text()) == {"old": True}
     assert os.listdir(tmp_path) == ["out.json"]
+
+
+def test_an_isometric_compare_json_replays_run_by_run(tmp_path, monkeypatch, capsys):
+    """`isometric --compare A,B --json F` writes both runs; `replay F` replays each and
+    compares every number (it was refused as 'no scenario/inputs/params'), and an edited
+    number in one run is a difference named by its run."""
+    from neuroelbow.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["isometric", "--excitation", "5", "--trials", "1", "--duration", "0.5", "--discard", "0.1",
+                 "--compare", "paper,common-drive", "--json", "cmp.json"]) == 0
+    capsys.readouterr()
+    assert main(["replay", "cmp.json", "--json", "again.json"]) == 0
+    assert "replay identical to cmp.json (2 runs; every number, bit for bit)" in capsys.readouterr().out
+    again = json.loads((tmp_path / "again.json").read_text())
+    old = json.loads((tmp_path / "cmp.json").read_text())
+    assert sorted(again["runs"]) == sorted(old["runs"]) == ["common-drive", "paper"]
+    old["runs"]["paper"]["mvc_force_n"] += 1e-9
+    (tmp_path / "cmp.json").write_text(json.dumps(old))
+    assert main(["replay", "cmp.json"]) == 1
+    assert "replay DIFFERS from cmp.json in 1 value(s); first: runs['paper'].mvc_force_n: " in capsys.readouterr().out
