@@ -109,7 +109,7 @@ def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
     iso.add_argument("--cv-method", default="window", choices=("window", "segments"),
                      help="CV over the whole kept window (default, the paper) or over linearly detrended 1-s "
                           "segments, averaged (Moritz et al. 2005)")
-    iso.add_argument("--baseline", default="total", choices=("total", "zeroed"),
+    iso.add_argument("--baseline", default=None, choices=("total", "zeroed"),
                      help="--plot the CV of total force (default, the paper) or of the force above the resting "
                           "baseline (E = 0, same seeds: a dynamometer zeroed at rest)")
     iso.add_argument("--compare", help="parameter sets (names or TOML files) to run and draw in one Fig. 3, "

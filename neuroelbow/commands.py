@@ -180,6 +180,7 @@ def cmd_isometric(args) -> int:
     if args.compare is not None:
         return _isometric_compare(args)
     out = _check_io(args, {"--json": args.json, "--plot": args.plot, "--rrd": args.rrd}, _model_inputs(args))
+    _baseline_needs_plot(args)
     rec = _recording(args, out)
     model = _load_model(args)
     iso = api.isometric(model, excitation=args.excitation, target_mvc=args.target_mvc, trials=args.trials,
@@ -197,6 +198,14 @@ def cmd_isometric(args) -> int:
     return 0
 
 
+def _baseline_needs_plot(args) -> None:
+    """--baseline only chooses what --plot draws: given alone it would do nothing."""
+    if args.baseline is not None and not args.plot:
+        raise UsageError(f"--baseline {args.baseline} chooses the CV --plot draws: give --plot PATH too "
+                         f"(the table and --json hold both CVs)")
+    args.baseline = args.baseline or "total"
+
+
 def _isometric_compare(args) -> int:
     """--compare A,B: the same isometric experiment for each named parameter set (or
     TOML file), printed one after the other, drawn in one Fig. 3 (--plot) and
@@ -210,6 +219,7 @@ def _isometric_compare(args) -> int:
     if args.params or args.rrd or args.spawn:
         raise UsageError("--compare names the parameter sets itself; it takes no --params, --rrd or --spawn")
     out = _check_io(args, {"--json": args.json, "--plot": args.plot}, {"--mjcf": getattr(args, "mjcf", None)})
+    _baseline_needs_plot(args)
     models = {}
     for n in names:  # every set is loaded (and refused) before anything runs
         args.params = n
@@ -275,6 +285,8 @@ def cmd_sweep(args) -> int:
                            "--rrd": args.rrd}, _model_inputs(args))
     rec = _recording(args, out)
     cond = None
+    if args.rrd_condition is not None and not rec:
+        raise UsageError("--rrd-condition chooses the condition --rrd or --spawn records: give one of them too")
     if rec:
         cond = (args.speeds[0], args.resistances[0])
         if args.rrd_condition is not None:

@@ -134,6 +134,10 @@ CASES = [
     (I + ["--duration", "1e9"], "of memory"),
     (I + ["--trials", "100000"], "of memory"),
     (["flex", "--speed", "1e-6"], "of memory"),
+    # an option that only shapes another one, given without it (it would do nothing)
+    (I + ["--baseline", "zeroed"], "--baseline zeroed chooses the CV --plot draws: give --plot PATH too"),
+    (["sweep", "--speeds", "5", "--resistances", "0", "--rrd-condition", "5,0"],
+     "--rrd-condition chooses the condition --rrd or --spawn records"),
     # a resistance with no field: recorded, and acting on nothing
     (["flex", "--field", "none", "--resistance", "1"], "--resistance 1 is a level of no field"),
     (["sweep", "--field", "none", "--speeds", "5", "--resistances", "0,1"], "--resistances 1 is a level of no field"),
