@@ -118,7 +118,11 @@ def _warn_untracked(per, plan, fld, log) -> None:
     if bad:
         from .movement import TRACKING_MIN_FRAC
 
-        msg = (f"warning: {bad} of {len(per)} trial(s) at {plan.speed_deg_s:g} deg/s ({fld.kind} {fld.level:g}) did "
+        from .fields import field_kind
+
+        unit = field_kind(fld.kind).level_unit
+        level = f"{fld.kind} {fld.level:g}" + ("" if unit in ("", "-") else f" {unit}")
+        msg = (f"warning: {bad} of {len(per)} trial(s) at {plan.speed_deg_s:g} deg/s ({level}) did "
                f"not track: mean speed below {100 * TRACKING_MIN_FRAC:.0f} % of the target over the window; their "
                f"CV of speed is null")
         if log:

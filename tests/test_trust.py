@@ -289,6 +289,7 @@ def test_the_controller_comes_from_the_parameters(model):
     static = ne.flexion(model.replace(controller={"feedback": False, "feedforward": "static"}), **kw)
     # the static feed-forward alone does not move the arm at 10 deg/s: its CV is null, said in one line
     assert static.run["results"]["cv_speed_pct"]["mean"] is None and len(said) == 1 and "did not track" in said[0]
+    assert "at 10 deg/s (load 0 N m) did not track" in said[0], said  # the level in its field's unit
     assert static.run["feedforward"]["model"] == "static"
     off = ne.flexion(model.replace(controller={"feedback": False}), **kw)
     assert off.run["feedback"] is False and off.run["feedforward"]["model"] == "dynamic"
