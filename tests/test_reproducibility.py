@@ -104,10 +104,26 @@ def test_sweep_interrupted_once_its_conditions_are_done_keeps_them_all(tmp_path,
     """The sweep through the study engine (no --rrd): a signal the moment stderr says
     "6/6 conditions ... done" lost every condition (the summaries, tables and JSON were
     still to come: no file, "neuroelbow: interrupted").  Now the six are written, marked
-    partial, and stderr has one line about the sweep (no study, no --resume)."""
+    partial, and stderr has one line about the sweep (no study, no --resume).
+
+    The signal must land while the conditions are summed up, ~0.1 s after that line on
+    a quiet host: a loaded one let the whole command end first (exit 0, CI saw it).  So
+    the command's summing-up waits for the file `go`, made once the signal is sent."""
     env = dict(os.environ, RERUN_ANALYTICS="false")
     (tmp_path / "static.toml").write_text('[controller]\nfeedforward = "static"\n')
-    proc = subprocess.Popen([sys.executable, "-m", "neuroelbow.cli", *SWEEP6, "--params", "static.toml",
+    gated = ("import os, sys, time\n"
+             "from neuroelbow import movement\n"
+             "orig = movement.condition_measures\n"
+             "def gated(*a, **k):\n"
+             "    t0 = time.time()\n"
+             "    while not os.path.exists('go') and time.time() - t0 < 300:\n"
+             "        time.sleep(0.01)\n"
+             "    return orig(*a, **k)\n"
+             "movement.condition_measures = gated\n"
+             "sys.argv[0] = 'neuroelbow'\n"
+             "from neuroelbow.cli import main\n"
+             "sys.exit(main())\n")
+    proc = subprocess.Popen([sys.executable, "-c", gated, *SWEEP6, "--params", "static.toml",
                              "--json", "s.json"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     deadline, seen = time.time() + 300, []
@@ -118,6 +134,8 @@ def test_sweep_interrupted_once_its_conditions_are_done_keeps_them_all(tmp_path,
             break
     assert "6/6 conditions" in seen[-1], "".join(seen)
     proc.send_signal(sig)
+    time.sleep(0.2)  # delivered: a signal to a live process arrives at once; the gate only slows the next step
+    (tmp_path / "go").write_text("")
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == status, err
     d = json.loads((tmp_path / "s.json").read_text())
