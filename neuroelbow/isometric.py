@@ -183,12 +183,18 @@ def hold_lmtc_m(params: ModelParams, plant: Plant) -> float:
     return params.muscle.l_mtc_ref_m - plant.moment_arms_m[0] * dth
 
 
+def static_mvc_n(params: ModelParams, lmtc_m: float | None = None) -> float:
+    """The noise-free static flexor force at E = 100 (N) at lmtc_m (hold_lmtc_m; None:
+    l_mtc_ref): what a simulated MVC must come close to."""
+    lm = params.muscle.l_mtc_ref_m if lmtc_m is None else lmtc_m
+    return float(static_force(MVC_EXCITATION, lm, params))
+
+
 def check_mvc(params: ModelParams, mvc_n: float, lmtc_m: float | None = None) -> None:
     """Refuse (SimulationError) a simulated MVC force mvc_n (N) more than
     MVC_STATIC_RTOL from the static one at the held length lmtc_m (hold_lmtc_m;
     None: l_mtc_ref)."""
-    lm = params.muscle.l_mtc_ref_m if lmtc_m is None else lmtc_m
-    static = float(static_force(MVC_EXCITATION, lm, params))
+    static = static_mvc_n(params, lmtc_m)
     if not (math.isfinite(mvc_n) and abs(mvc_n - static) <= MVC_STATIC_RTOL * static):
         raise engine.SimulationError(
             f"the simulated MVC force {mvc_n:.4g} N is not the muscle's static MVC {static:.4g} N (E = 100, "

@@ -31,7 +31,8 @@ import numpy as np
 from .checks import inputs_checked, integer, number
 from .cluster import HeldSignals
 from .io import Terminated
-from .isometric import IsometricProtocol, check_above_rest, check_protocol, run_isometric
+from .isometric import (IsometricProtocol, check_above_rest, check_protocol, hold_lmtc_m, run_isometric,
+                        static_mvc_n)
 from .inputs import (OPTIONAL_INPUTS, validate_flex_inputs, validate_isometric_inputs,
                      validate_sweep_inputs)
 from .model import Model, run_meta, as_model, load_params, with_controller
@@ -76,8 +77,12 @@ def isometric(model: Model | None = None, *, excitation=None, target_mvc=None, t
     if inputs["target_mvc_pct"] is not None:
         # refuse targets below the resting force before the MVC trials run; the
         # noise-free static MVC stands in for the measured one here (they differ by
-        # ~0.3 %), and calibrate() checks again against the measured MVC
-        check_above_rest(model.params, inputs["target_mvc_pct"], model.static_mvc_force_n)
+        # ~0.3 %), and calibrate() checks again against the measured MVC.  Both at the
+        # held length (plant.hold_angle_deg; l_mtc_ref at the default 90 deg)
+        lm = hold_lmtc_m(model.params, model.plant)
+        static_mvc = (model.static_mvc_force_n if lm == model.params.muscle.l_mtc_ref_m
+                      else static_mvc_n(model.params, lm))
+        check_above_rest(model.params, inputs["target_mvc_pct"], static_mvc, lmtc_m=lm)
     if log:
         log(f"isometric: {nlev} level(s) x {protocol.trials} trials x {protocol.duration_s:g} s, seed {inputs['seed']}")
     t0 = time.perf_counter()

@@ -82,3 +82,26 @@ def test_a_hold_angle_of_the_documented_range_runs_against_its_own_static_forces
     static = float(static_force(100.0, lm, m.params))
     assert abs(run["mvc_force_n"] - static) <= MVC_STATIC_RTOL * static
     assert abs(run["levels"][0]["mean_force_mvc_pct"] - 5.0) <= 5.0 * 0.05  # calibrated at that length
+
+
+def test_the_targets_floor_before_the_run_is_the_held_lengths(monkeypatch):
+    """At a hold angle of 10 deg the resting force is 0.417 %MVC of that length's MVC,
+    at l_mtc_ref 0.508 %MVC.  The check before the run uses the held length: 0.40 %MVC
+    is refused before any trial, 0.45 %MVC goes on to the MVC trials (at l_mtc_ref it
+    was refused)."""
+    import importlib
+
+    I = importlib.import_module("neuroelbow.isometric")  # the module (ne.isometric is the API's function)
+
+    class MvcTrials(Exception):
+        pass
+
+    def mvc_trials(*a, **k):
+        raise MvcTrials
+
+    monkeypatch.setattr(I, "measure_mvc", mvc_trials)
+    m = ne.Model(ne.ModelParams.from_dict({"plant": {"hold_angle_deg": 10.0}}))
+    with pytest.raises(ne.ParameterError, match=r"lies below the resting force 0\.417 %MVC"):
+        ne.isometric(m, target_mvc=[0.40], trials=1, duration_s=0.5, discard_s=0.1)
+    with pytest.raises(MvcTrials):
+        ne.isometric(m, target_mvc=[0.45], trials=1, duration_s=0.5, discard_s=0.1)
