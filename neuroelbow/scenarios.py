@@ -406,6 +406,7 @@ def _sweep_by_study(model, run_model, inputs, conds, parts, bar, total, log, hel
     from .movement import BAND_COLUMNS, BAND_KEY, MEASURE_KEYS, condition_measures, summarize
     from .measures import SPEED_BANDS_HZ
     from .study_chunks import condition_inputs
+    from .study_spec import params_key
 
     cc = run_model.params.controller.cocontraction_pct_mvc
     study = {"format": S.STUDY_FORMAT, "scenario": "flex", "trials": inputs["trials"], "seed": inputs["seed"],
@@ -436,8 +437,12 @@ def _sweep_by_study(model, run_model, inputs, conds, parts, bar, total, log, hel
                     f"{el:.0f} s elapsed, ~{time_left(el, done_sim[0], total)} s left")
 
     # one build for the run and the summary below: each condition's feed-forward (in
-    # its inputs) is read back from the study's models, not learned again on run_model's plant
-    with S.shared_models():
+    # its inputs) is read back from the study's models, not learned again on run_model's plant.
+    # The study's model of its one parameter set is the sweep's own (the same parameters
+    # and MJCF), so its plant's derived data (the inverse table, ~0.45 s; the muscles'
+    # constants) is not built a second time
+    with S.shared_models() as models:
+        models.sets.get((params_key(study, "base"), study["mjcf"]["xml"]), lambda: model)
         res = S.run_study(study, progress=lambda f: bar.to(f * total), on_chunk=finished, keep_windows=True)
         held.hold()  # (already, if every condition finished)
         bar.close()
