@@ -365,20 +365,6 @@ def cmd_study(args) -> int:
     return 0
 
 
-def _compare_runs(path):
-    """The runs {name: result} of an isometric --compare JSON, else None (a file that
-    is not one, or cannot be read: replay says why)."""
-    import json
-
-    try:
-        old = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, ValueError):
-        return None
-    if isinstance(old, dict) and old.get("scenario") == "isometric_compare" and isinstance(old.get("runs"), dict):
-        return old["runs"]
-    return None
-
-
 def _replay_compare(path, runs: dict, out) -> int:
     """replay of an isometric --compare JSON: each run replayed and compared; --json
     writes the replayed runs in the same form."""
@@ -406,7 +392,7 @@ def _replay_compare(path, runs: dict, out) -> int:
 
 
 def cmd_replay(args) -> int:
-    from .replayer import replay
+    from .replayer import read_result, replay
 
     if Path(args.file).is_dir():
         from .params import ParameterError
@@ -436,10 +422,10 @@ def cmd_replay(args) -> int:
         return 0
 
     out = _check_io(args, {"--json": args.json}, {"the replayed file": args.file})
-    runs = _compare_runs(args.file)
-    if runs is not None:
-        return _replay_compare(args.file, runs, out)
-    rep = replay(args.file)
+    old, where = read_result(args.file)  # read once: an isometric --compare JSON is replayed run by run
+    if isinstance(old, dict) and old.get("scenario") == "isometric_compare" and isinstance(old.get("runs"), dict):
+        return _replay_compare(args.file, old["runs"], out)
+    rep = replay(old, where=where)
     for n in rep.notes:
         _log(f"replay: note: {n}")
     print_result(rep.result.run)

@@ -42,34 +42,11 @@ def inverse_table(params: ModelParams, plant: Plant) -> InverseTable:
     neither the noise (ISI CV, common input) nor the controller, so the table is built
     from the noise-free muscles and shared by the internal model's noise-free
     parameters and every controller of one parameter set."""
-    key, quiet, (r, lo, hi) = _table_key(params, plant)
-    return plant.derived.inverse.get(key, lambda: _inverse_table(quiet, r, lo, hi))
-
-
-def _table_key(params: ModelParams, plant: Plant):
-    """(the inverse table's key on plant.derived, the noise-free parameters, (r, lo, hi))."""
     lo, hi = plant.range_rad
     r = max(plant.moment_arms_m)
     quiet = noise_free(params)
-    return (quiet.muscle, quiet.pool, quiet.plant, r, lo, hi), quiet, (r, lo, hi)
-
-
-def static_mvc_force_n(params: ModelParams, plant: Plant) -> float:
-    """The static flexor force at E = 100 and l_mtc_ref (N), the %MVC reference: the
-    inverse table's mvc_force_n, without building the table where it is not built
-    yet (an isometric %MVC run needs this number alone; the table's 25 x 581 static
-    equilibria take ~0.2-0.45 s).  The same number either way (_static_mvc)."""
-    key, quiet, _ = _table_key(params, plant)
-    if key in plant.derived.inverse:
-        return plant.derived.inverse.get(key, None).mvc_force_n
-    return plant.derived.muscles.get(("static_mvc",) + key, lambda: _static_mvc(quiet))
-
-
-def _static_mvc(quiet: ModelParams, one=None) -> float:
-    """The noise-free static flexor force at E = 100 and l_mtc_ref (N); one: the
-    muscle's constants (K.muscle_constants(quiet, None, 1)) where already built."""
-    one = K.muscle_constants(quiet, None, 1) if one is None else one
-    return float(K.static_force(100.0, quiet.muscle.l_mtc_ref_m, quiet, one))
+    return plant.derived.inverse.get((quiet.muscle, quiet.pool, quiet.plant, r, lo, hi),
+                                     lambda: _inverse_table(quiet, r, lo, hi))
 
 
 def _inverse_table(params: ModelParams, r: float, lo: float, hi: float, nl: int = 25, nf: int = 1001):
@@ -84,7 +61,7 @@ def _inverse_table(params: ModelParams, r: float, lo: float, hi: float, nl: int 
     egrid = np.concatenate([np.linspace(0, 5, 201)[:-1], np.linspace(5, 100, 381)])
     one = K.muscle_constants(params, None, 1)  # one muscle's, built once for the table
     F = K.static_force(egrid[None, :], lens[:, None], params, one)  # (nl, ne)
-    mvc_ref = _static_mvc(params, one)
+    mvc_ref = float(K.static_force(100.0, lref, params, one))
     df = float(F[:, -1].max()) / (nf - 1)
     fgrid = np.arange(nf) * df
     table = np.empty((nl, nf))

@@ -10,7 +10,7 @@ from pathlib import Path
 
 
 from .version import __version__
-from .feedforward import static_mvc_force_n
+from .movement import inverse_table
 from .params import ModelParams, ParameterError, bad_value
 from .plant import Plant
 
@@ -129,7 +129,7 @@ class Model:
     def static_mvc_force_n(self) -> float:
         """Noise-free static flexor force at E = 100 and l_mtc_ref (N): the %MVC
         reference of the movement scenarios."""
-        return static_mvc_force_n(self.params, self.plant)
+        return inverse_table(self.params, self.plant).mvc_force_n
 
     def __repr__(self):
         return f"Model(mjcf={self.mjcf_path or 'packaged forearm.xml'}, params={self.params})"

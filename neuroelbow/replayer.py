@@ -96,12 +96,10 @@ def _replay_model(old: dict, notes: list) -> Model:
     return Model(params, mjcf=mj)
 
 
-def replay(source) -> ReplayResult:
-    """Re-run a result (a path to a result JSON, or its dict) with its recorded inputs,
-    parameters, MJCF content and seed, validated exactly as a new run, and compare
-    every number.  A partial sweep replays only its finished conditions (one that
-    holds none, stopped before any finished, is refused: nothing to replay).  A version
-    difference alone is a note, not a difference."""
+def read_result(source) -> tuple[dict, str]:
+    """(the result's dict, how messages name it) of a result JSON's path or its dict:
+    ParameterError, in one line, for a study's directory, a missing or unreadable
+    file, or anything else."""
     if isinstance(source, (str, os.PathLike)):
         p = path_arg("replay", source)
         if p.is_dir():
@@ -118,12 +116,22 @@ def replay(source) -> ReplayResult:
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
             raise ParameterError(f"replay: {str(source)!r} is not a neuroelbow result JSON "
                                  f"({e.__class__.__name__})") from None
-        where = repr(str(source))
-    elif isinstance(source, dict):
-        old, where = source, "the result"
-    else:
-        raise bad_value("replay", source, "must be a result JSON's path or its dict (a study's directory: "
-                        "neuroelbow.replay_study)")
+        return old, repr(str(source))
+    if isinstance(source, dict):
+        return source, "the result"
+    raise bad_value("replay", source, "must be a result JSON's path or its dict (a study's directory: "
+                    "neuroelbow.replay_study)")
+
+
+def replay(source, *, where: str | None = None) -> ReplayResult:
+    """Re-run a result (a path to a result JSON, or its dict) with its recorded inputs,
+    parameters, MJCF content and seed, validated exactly as a new run, and compare
+    every number.  A partial sweep replays only its finished conditions (one that
+    holds none, stopped before any finished, is refused: nothing to replay).  A version
+    difference alone is a note, not a difference.  where: how messages name a dict
+    source (read_result's second item; default "the result")."""
+    old, named = read_result(source)
+    where = where if where is not None and isinstance(source, dict) else named
     if isinstance(old, dict) and old.get("scenario") == "isometric_compare" and isinstance(old.get("runs"), dict):
         raise ParameterError(f"replay: {where} is an isometric --compare result of {len(old['runs'])} runs: "
                              f"replay each ([replay(run) for run in result['runs'].values()]; `neuroelbow "

@@ -143,6 +143,12 @@ def _attribution_lines(label: str, r: dict) -> list[str]:
     return out + lines
 
 
+def level_text(level: float, unit: str) -> str:
+    """A field's level as the terminal shows it: "1 N m" (unit: its kind's level_unit),
+    or "1" where the level has no unit (field "none")."""
+    return f"{level:g}" if unit in ("", "-") else f"{level:g} {unit}"
+
+
 def flex_table(run: dict, level_unit: str = "N m") -> str:
     """The terminal table of a flexion or a sweep result; level_unit: that of its field's level."""
     if run["scenario"] == "flex":
@@ -156,9 +162,8 @@ def flex_table(run: dict, level_unit: str = "N m") -> str:
     rows = [_flex_header(level_unit)]
     for c in run["conditions"]:
         rows.append(_flex_row(c["speed_deg_s"], c["resistance_nm"], run["field"], c["results"]))
-        level = (f"{c['resistance_nm']:g}" if level_unit in ("", "-") else
-                 f"{c['resistance_nm']:g} {level_unit}")
-        rows += _attribution_lines(f"{c['speed_deg_s']:g} deg/s, {level}:", c["results"])
+        rows += _attribution_lines(f"{c['speed_deg_s']:g} deg/s, {level_text(c['resistance_nm'], level_unit)}:",
+                                   c["results"])
     if run.get("partial"):
         rows.append(f"(partial: {len(run['conditions'])} finished condition(s))")
     return "\n".join(rows)

@@ -80,9 +80,7 @@ def isometric(model: Model | None = None, *, excitation=None, target_mvc=None, t
         # ~0.3 %), and calibrate() checks again against the measured MVC.  Both at the
         # held length (plant.hold_angle_deg; l_mtc_ref at the default 90 deg)
         lm = hold_lmtc_m(model.params, model.plant)
-        static_mvc = (model.static_mvc_force_n if lm == model.params.muscle.l_mtc_ref_m
-                      else static_mvc_n(model.params, lm))
-        check_above_rest(model.params, inputs["target_mvc_pct"], static_mvc, lmtc_m=lm)
+        check_above_rest(model.params, inputs["target_mvc_pct"], static_mvc_n(model.params, lm), lmtc_m=lm)
     if log:
         log(f"isometric: {nlev} level(s) x {protocol.trials} trials x {protocol.duration_s:g} s, seed {inputs['seed']}")
     t0 = time.perf_counter()
@@ -124,9 +122,9 @@ def _warn_untracked(per, plan, fld, log) -> None:
         from .movement import TRACKING_MIN_FRAC
 
         from .fields import field_kind
+        from .report import level_text
 
-        unit = field_kind(fld.kind).level_unit
-        level = f"{fld.kind} {fld.level:g}" + ("" if unit in ("", "-") else f" {unit}")
+        level = f"{fld.kind} {level_text(fld.level, field_kind(fld.kind).level_unit)}"
         msg = (f"warning: {bad} of {len(per)} trial(s) at {plan.speed_deg_s:g} deg/s ({level}) did "
                f"not track: mean speed below {100 * TRACKING_MIN_FRAC:.0f} % of the target over the window; their "
                f"CV of speed is null")
@@ -345,9 +343,9 @@ def condition_label(c, kind: str) -> str:
     field kind's unit (neuroelbow.fields: N m for load and coulomb, N m s/rad viscous,
     N m/rad elastic)."""
     from .fields import field_kind
+    from .report import level_text
 
-    unit = field_kind(kind).level_unit
-    return f"{c[0]:g} deg/s, {c[1]:g}" + ("" if unit in ("", "-") else f" {unit}")
+    return f"{c[0]:g} deg/s, {level_text(c[1], field_kind(kind).level_unit)}"
 
 
 def time_left(elapsed: float, done: float, total: float) -> str:
