@@ -131,17 +131,19 @@ def feedforward_excitation(params, plant, theta, w, f_need, *, lead_s=FF_LEAD_S,
 
 
 def _learn_levels(params, plant, theta, w, f_needs, runs, *, lead_s=FF_LEAD_S, gain=FF_GAIN,
-                  cutoff_hz=FF_CUTOFF_HZ, iterations=FF_ITERATIONS, dt=None, residual=True):
+                  cutoff_hz=FF_CUTOFF_HZ, iterations=FF_ITERATIONS, dt=None, residual=True, model=None):
     """feedforward_excitation's learning of each of f_needs (its levels) side by side:
     every iteration runs all of them through runs (one compiled call in a batch).
     Returns ([E], [the internal model's forces with E], [residual]); without
     residual, the last run (of the final E, for the residual alone) is not made and
-    the forces and residuals are None."""
+    the forces and residuals are None.  model: the InternalModel of this plan at dt,
+    when the caller has one (so its passive run is made once)."""
     from scipy import signal
 
     dt = plant.dt if dt is None else dt
     # the internal model is noise-free: no common synaptic input either
-    model = InternalModel(params, plant, theta, w, dt)
+    if model is None:
+        model = InternalModel(params, plant, theta, w, dt)
     table, grid, _ = inverse_table(model.params, plant)
     lm = model.lm
     e_targets = [_einv(f, lm, table, grid) for f in f_needs]
@@ -241,7 +243,7 @@ def _schedule(params, plant, theta, w, tau, ccs, factors, dt, b_ext, model, runs
     # the levels' learnings are independent (each its own internal-model runs): learned
     # side by side, each iteration's runs of every level in one call (runs)
     levels, _, _ = _learn_levels(params, plant, theta, w, [muscle_forces(plant, tau, fac * ccs) for fac in factors],
-                                 runs, dt=dt, residual=False)
+                                 runs, dt=dt, residual=False, model=model)
     seg = max(1, int(round(FF_CC_SEGMENT_S / dt)))
     xf = max(1, int(round(FF_CC_CROSSFADE_S / dt)))
     starts = np.arange(0, n, seg)
@@ -328,9 +330,10 @@ def _stored_or_learned(plant, key, nsteps, learn):
 
 
 # a batch of plans learned together (learn_plans_on_plants) holds every level's
-# arrays of each at once (~10 (n, 2) arrays of float64 per level: ~1.4 kB per plan
-# step with 9 levels); plans are batched up to this many steps in all (~140 MB), the
-# rest in further batches
+# arrays of each at once (~10 (n, 2) arrays of float64 per level) and each plan's
+# passive run (learning_bytes: ~3.2 kB per plan step with 9 levels and 60 units);
+# plans are batched up to this many steps in all (~320 MB), the rest in further
+# batches
 FF_BATCH_STEPS = 100_000
 
 
@@ -403,15 +406,20 @@ FF_LEARN_DT_S = 1e-3
 # check counts (learning_bytes) besides the trials' time series: each level's targets,
 # excitations and forces (n, 2) side by side, a batch round's concatenated excitations
 # and forces with the previous round's still held, the filtfilt temporaries and the
-# internal model's lengths and rates.  Measured (peak RSS above the warmed process,
-# NEUROELBOW_CACHE_DIR=off, the default flexion's 9 levels): 102 / 229 / 406 / 809 MB for
-# plans of 0.10 / 0.20 / 0.40 / 0.80 M steps, 1008 B per step with no fixed cost (the
-# 0.2 M plan's 1132 B/step: the allocator's mmap threshold); with one level
-# (cocontraction_span_pct = 0) 32 / 77 MB for 0.2 / 0.4 M steps, 227 B per step: so ~130
-# B per step shared and ~98 B per level.  Counted with a margin of about 30 % (1322 B
-# per step with 9 levels, 298 with one):
+# internal model's lengths and rates.  Measured before the passive run below was kept
+# (peak RSS above the warmed process, NEUROELBOW_CACHE_DIR=off, the default flexion's 9
+# levels): 102 / 229 / 406 / 809 MB for plans of 0.10 / 0.20 / 0.40 / 0.80 M steps, 1008
+# B per step with no fixed cost (the 0.2 M plan's 1132 B/step: the allocator's mmap
+# threshold); with one level (cocontraction_span_pct = 0) 32 / 77 MB for 0.2 / 0.4 M
+# steps, 227 B per step: so ~130 B per step shared and ~98 B per level.  Counted with a
+# margin of about 30 % (1322 B per step with 9 levels, 298 with one):
 FF_LEARN_BYTES_PER_STEP = 170  # the levels' shared arrays
 FF_LEARN_BYTES_PER_STEP_LEVEL = 128  # each level's
+# and, counted exactly, the plan's passive run (internal_model._passive_tables): its
+# units' CE lengths and tendon forces, 2 x 2 muscles x pool.n_units float64 per step
+# (1920 B with 60 units).  Measured with it (the default flexion, plans of 0.10 / 0.20
+# M steps): 312 / 607 MB, 3044 / 2997 B per step, against 3242 counted.
+FF_LEARN_PASSIVE_FLOATS_PER_UNIT = 4
 # the plan's own arrays at the plant's step while it is learned (plan_forces: theta,
 # w, a, tau, load, cc, b_ext; engine.estimate_run_bytes counts 12 float64 per step for
 # a run's plan) and a resampling's copies at another step: float64 per plant step
@@ -443,7 +451,8 @@ def learning_bytes(params, nsteps: int, dt: float) -> int:
     the learning's are freed)."""
     if params.controller.feedforward != "dynamic":
         return 0
-    per = FF_LEARN_BYTES_PER_STEP + FF_LEARN_BYTES_PER_STEP_LEVEL * learning_levels(params)
+    per = (FF_LEARN_BYTES_PER_STEP + FF_LEARN_BYTES_PER_STEP_LEVEL * learning_levels(params)
+           + 8 * FF_LEARN_PASSIVE_FLOATS_PER_UNIT * params.pool.n_units)
     return int(per * learning_steps(nsteps, dt) + FF_PLAN_FLOATS_PER_STEP * 8 * int(nsteps))
 
 

@@ -55,6 +55,9 @@ class InternalModel:
         self.vm = np.ascontiguousarray(np.stack([-r_f * w, r_e * w], axis=1))
         # the runs that may share one compiled call: the same muscle constants and step
         self.group = (self.params.muscle, self.params.pool, float(dt))
+        # the plan's passive run (every excitation 0), where the batch keeps it:
+        # (lengths, forces, row) of a PassiveTables (_passive_tables)
+        self._passive = None
 
     def start(self, e0):
         """A fresh state in equilibrium at excitations e0 (2,) and the plan's first length."""
@@ -233,6 +236,8 @@ def _run_group(reqs):
             rows += q.model.lm.shape[0]
     lm = np.concatenate([m.lm for m, _ in models.values()])
     vm = np.concatenate([m.vm for m, _ in models.values()])
+    # the passive runs of the models whose runs have no damping, in one pair of tables
+    p_l, p_f, p_row = _passive_tables([q.model for q in reqs if not q.damping])
     # the runs' states: fresh ones in equilibrium (one build for all), the others copied in
     fresh = [r for r, q in enumerate(reqs) if q.run is None]
     e0 = np.array([reqs[r].E[0] for r in fresh]).reshape(-1, 2)
@@ -252,13 +257,14 @@ def _run_group(reqs):
     e_off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
     d_lens = [q.E.shape[0] if q.damping else 0 for q in reqs]
     d_off = np.concatenate([[0], np.cumsum(d_lens)]).astype(np.int64)
-    runs = np.array([[e_off[r], models[id(q.model)][1] + q.k0, lens[r], d_off[r] if q.damping else -1]
+    runs = np.array([[e_off[r], models[id(q.model)][1] + q.k0, lens[r], d_off[r] if q.damping else -1,
+                      PASSIVE_NONE if q.damping else PASSIVE_READ, p_row.get(id(q.model), 0) + q.k0]
                      for r, q in enumerate(reqs)], dtype=np.int64)
     E = np.ascontiguousarray(np.concatenate([q.E for q in reqs]), float)
     F = np.empty_like(E)
     D = np.empty((int(d_off[-1]), 2))
     order, bounds = _workers(lens, min(n, K.get_num_threads()))
-    K.run_muscles_along_many(model0.dt, E, lm, vm, runs, order, bounds, mus, st, F, D)
+    K.run_muscles_along_many(model0.dt, E, lm, vm, runs, order, bounds, mus, st, F, D, p_l, p_f, _smin(mus))
     out = []
     for r, q in enumerate(reqs):
         f = F[e_off[r]:e_off[r + 1]]
@@ -267,6 +273,68 @@ def _run_group(reqs):
                 getattr(q.run[1], fld)[0] = getattr(st, fld)[r]
         out.append((f, D[d_off[r]:d_off[r + 1]]) if q.damping else f)
     return out
+
+
+PASSIVE_NONE, PASSIVE_READ, PASSIVE_RECORD = K.PASSIVE_NONE, K.PASSIVE_READ, K.PASSIVE_RECORD
+
+
+def _smin(mus):
+    """(M, U): each muscle's suffix minima of its recruitment thresholds
+    (kernels.muscles_step_tabled)."""
+    return np.ascontiguousarray(np.minimum.accumulate(mus.rte[:, ::-1], axis=1)[:, ::-1])
+
+
+def _passive_tables(models):
+    """(lengths, forces, {id(model): first row}): the passive runs (every excitation
+    0, from a fresh start at the plan's first length) of models, in one pair of
+    tables ((rows, 2, U) each; a model's n + 1 rows: its units' CE lengths (m) and
+    tendon forces (N) at each step's start, the lengths also after the last step).
+    The batch's runs take every unit that is in that run's state and below its
+    threshold along it (kernels.muscles_step_tabled): a unit is stepped only once
+    it has been recruited.  A model's run is made once, in one compiled call with
+    the other models' (kernels._along_one's PASSIVE_RECORD runs), and the model
+    keeps its rows; models whose rows are in different tables are copied into new
+    ones together (the learners of a batch hand in their runs together, so that is
+    rare)."""
+    seen = {}
+    for m in models:
+        seen.setdefault(id(m), m)
+    models = list(seen.values())
+    if not models:
+        return np.empty((0, 2, 0)), np.empty((0, 2, 0)), {}
+    homes = {id(m._passive[0]) if m._passive is not None else None for m in models}
+    if len(homes) == 1 and None not in homes:
+        return models[0]._passive[0], models[0]._passive[1], {id(m): m._passive[2] for m in models}
+    model0 = models[0]
+    U = model0.params.pool.n_units
+    rows = sum(m.lm.shape[0] + 1 for m in models)
+    lengths, forces = np.zeros((rows, 2, U)), np.zeros((rows, 2, U))
+    at, todo, row = {}, [], 0
+    for m in models:
+        n = m.lm.shape[0]
+        if m._passive is not None:
+            old_l, old_f, r0 = m._passive
+            lengths[row:row + n + 1] = old_l[r0:r0 + n + 1]
+            forces[row:row + n + 1] = old_f[r0:r0 + n + 1]
+        else:
+            todo.append((m, row))
+        m._passive = (lengths, forces, row)
+        at[id(m)] = row
+        row += n + 1
+    if todo:
+        mus, st = model0.start_many(np.zeros((len(todo), 2)), np.array([m.lm[0] for m, _ in todo]))
+        mus = mus._replace(keys=np.zeros((len(todo), 2, U), np.uint64))
+        lm = np.concatenate([m.lm for m, _ in todo])
+        vm = np.concatenate([m.vm for m, _ in todo])
+        lens = [m.lm.shape[0] for m, _ in todo]
+        off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+        runs = np.array([[off[i], off[i], lens[i], -1, PASSIVE_RECORD, r0] for i, (_, r0) in enumerate(todo)],
+                        dtype=np.int64)
+        E = np.zeros((int(off[-1]), 2))
+        order, bounds = _workers(lens, min(len(todo), K.get_num_threads()))
+        K.run_muscles_along_many(model0.dt, E, lm, vm, runs, order, bounds, mus, st, np.empty_like(E),
+                                 np.empty((0, 2)), lengths, forces, _smin(mus))
+    return lengths, forces, at
 
 
 # the runs of the learners of learn_plans: each plan's thread takes part in the batch

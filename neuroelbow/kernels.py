@@ -75,7 +75,7 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 SOURCES_SHA256 = {
     "jit.py": "6584176715db78b76536794da26443195b1b8be99dce09e8f4d23b6af7af31cc",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
-    "muscle_kernels.py": "7d50a1675b53be2876cbd0c8221e9b89604c6bddcfaacc736c8d3d175262708e",
+    "muscle_kernels.py": "d0ca9b6cf9afab53aa6006683268d2a72412e9b9871bd57ec6f648a4801b055c",
     "control_kernels.py": "7f84176563f31f1239b8b08a66426b68ebda4c81d905ee969022cdb02fa456eb",
 }
 
@@ -413,14 +413,109 @@ def first_uniforms(keys, out):
 # The controller's internal model: many runs in one parallel call
 # ========================================================================================
 @jit
-def _along_one(r, dt, e, lmtc, vmtc, e0, l0, nsteps, d0, mus, st, force, damping):
+def muscles_step_tabled(i, t, dt, e, lmtc, vmtc, mus, st, force, passive_l, passive_f, k, first, nact, smin):
+    """muscles_step_trial for trial i of a rate-mode run (the controller's internal
+    model), its units from nact[m] on taken along the plan's passive run.
+
+    In rate mode a unit below its threshold (E < RTE) is not stimulated (nFR = 0),
+    so a unit that is in the passive run's state (gamma 0, its CE length the passive
+    run's) and stays below its threshold moves exactly as it does in the passive run
+    (every excitation 0; internal_model._passive_tables): passive_l[k] and
+    passive_f[k] (M, U) are that run's CE lengths (m) and tendon forces (N) at this
+    step's start.  smin (M, U): each muscle's suffix minima of RTE; the units from
+    nact[m] on (nact (M,), raised in place) all have RTE above every E so far and
+    are not stepped: their forces are read from passive_f, in unit order in the
+    muscle's sum, and a unit that leaves takes the passive run's state at this step
+    (first: this is the run's first step, where gamma is still the run's own).
+    finish_tabled writes the others' state after the run's last step.  The results
+    are muscles_step_trial's bit for bit; the cost falls with the units not
+    recruited (about 60 % of them in the default flexion's learning)."""
+    rte, fmax, kse, mp = mus.rte, mus.fmax, mus.kse, mus.mp
+    gain, mfr, frmax = mp[P_GAIN], mp[P_MFR], mp[P_FRMAX]
+    pulse = mp[P_STIM] == STIM_PULSE
+    t_end = t + dt
+    nu = rte.shape[1]
+    for m in range(rte.shape[0]):
+        em = e[m]
+        na = nact[m]
+        while na < nu and smin[m, na] <= em:  # unit na leaves the passive run, in its state at this step
+            st.l[i, m, na] = passive_l[k, m, na]
+            if not first:
+                st.g[i, m, na] = 0.0
+            na += 1
+        nact[m] = na
+        rate_units(na, em, rte[m], st, i, m, gain, mfr, frmax, t_end, pulse)
+        contract_units(na, dt, lmtc[m], vmtc[m], st, fmax, kse, i, m, mp)
+        total = 0.0
+        for u in range(na):
+            total += st.out_f[i, m, u]
+        for u in range(na, nu):
+            total += passive_f[k, m, u]
+        force[m] = total
+
+
+@jit
+def finish_tabled(i, nsteps, mus, st, passive_l, passive_f, k_end, nact):
+    """The state of trial i's units still on the passive run (from nact[m] on) after a
+    tabled run of nsteps >= 1 steps whose last step read row k_end - 1 of the
+    passive run: what muscles_step_trial would have left there."""
+    mp = mus.mp
+    pulse = mp[P_STIM] == STIM_PULSE
+    for m in range(mus.rte.shape[0]):
+        for u in range(nact[m], mus.rte.shape[1]):
+            gamma = st.g[i, m, u] if nsteps == 1 else 0.0  # at the last step's start
+            st.out_q[i, m, u] = active_state(gamma, passive_l[k_end - 1, m, u], mp)
+            st.out_f[i, m, u] = passive_f[k_end - 1, m, u]
+            st.l[i, m, u] = passive_l[k_end, m, u]
+            st.g[i, m, u] = 0.0
+            st.n[i, m, u] = 0.0
+            st.tn[i, m, u] = np.inf
+            st.out_s[i, m, u] = 0
+            if pulse:
+                st.out_j[i, m, u] = 0.0
+
+
+# a run of the internal model's batch (run_muscles_along_many) and its plan's passive
+# run (every excitation 0; internal_model._passive_tables): not read, read
+# (muscles_step_tabled), or this run is it and records it
+PASSIVE_NONE = 0
+PASSIVE_READ = 1
+PASSIVE_RECORD = 2
+
+
+@jit
+def _along_one(r, dt, e, lmtc, vmtc, e0, l0, nsteps, d0, pmode, p0, mus, st, force, damping, passive_l, passive_f,
+               smin):
     """Run r of run_muscles_along_many: trial r of mus/st for nsteps steps, the
     inputs from row e0 of e and row l0 of lmtc / vmtc, the forces to row e0 of force,
     and (d0 >= 0) the damping to row d0 of damping.  Step k's arithmetic is that of
-    run_muscles_along (and, with damping, run_muscles_along_damping) at its step k."""
+    run_muscles_along (and, with damping, run_muscles_along_damping) at its step k.
+    Row p0 of passive_l / passive_f is the run's first step in its plan's passive
+    run: under pmode PASSIVE_RECORD this run is the passive run and writes them
+    (CE lengths and tendon forces at each step's start, the lengths also after the
+    last step); under PASSIVE_READ (without damping) the units that are in that
+    run's state at the first step and stay below their thresholds are taken along
+    it (muscles_step_tabled: the same numbers, fewer operations)."""
     f = np.empty(e.shape[1])
     mp = mus.mp
     slack = mp[P_SLACK]
+    nu = mus.rte.shape[1]
+    if pmode == PASSIVE_READ and d0 < 0 and nsteps > 0:
+        nact = np.empty(e.shape[1], np.int64)
+        for m in range(e.shape[1]):  # the units from nact[m] on are in the passive run's state
+            na = nu
+            while (na > 0 and st.l[r, m, na - 1] == passive_l[p0, m, na - 1] and st.g[r, m, na - 1] == 0.0
+                   and st.out_j[r, m, na - 1] == 0.0):
+                na -= 1
+            nact[m] = na
+        for k in range(nsteps):
+            muscles_step_tabled(r, k * dt, dt, e[e0 + k], lmtc[l0 + k], vmtc[l0 + k], mus, st, f, passive_l,
+                                passive_f, p0 + k, k == 0, nact, smin)
+            for m in range(e.shape[1]):
+                force[e0 + k, m] = f[m]
+        finish_tabled(r, nsteps, mus, st, passive_l, passive_f, p0 + nsteps, nact)
+        return
+    record = pmode == PASSIVE_RECORD
     for k in range(nsteps):
         if d0 >= 0:
             for m in range(e.shape[1]):
@@ -436,21 +531,38 @@ def _along_one(r, dt, e, lmtc, vmtc, e0, l0, nsteps, d0, mus, st, force, damping
                                                      mp)
                         b += fq * den / num
                 damping[d0 + k, m] = b
+        if record:
+            for m in range(e.shape[1]):
+                for u in range(nu):
+                    passive_l[p0 + k, m, u] = st.l[r, m, u]
         muscles_step_trial(r, k * dt, dt, e[e0 + k], lmtc[l0 + k], vmtc[l0 + k], mus, st, f)
         for m in range(e.shape[1]):
             force[e0 + k, m] = f[m]
+            if record:
+                for u in range(nu):
+                    passive_f[p0 + k, m, u] = st.out_f[r, m, u]
+    if record:
+        for m in range(e.shape[1]):
+            for u in range(nu):
+                passive_l[p0 + nsteps, m, u] = st.l[r, m, u]
 
 
 @pjit
-def run_muscles_along_many(dt, e, lmtc, vmtc, runs, order, bounds, mus, st, force, damping):
+def run_muscles_along_many(dt, e, lmtc, vmtc, runs, order, bounds, mus, st, force, damping, passive_l, passive_f,
+                           smin):
     """Many runs of the controller's internal model (run_muscles_along) in one call:
     run r is trial r of mus / st (the state, updated in place), its row runs[r] =
     (first row of its excitations e and forces force, first row of its lmtc / vmtc,
-    its number of steps, first row of its damping in damping or -1 for none).  The
-    runs are independent: worker w runs order[bounds[w]:bounds[w + 1]] one after
-    another, the workers in parallel, so each run's arithmetic is the one it has
-    alone and only the scheduling differs (feedforward's batch learning)."""
+    its number of steps, first row of its damping in damping or -1 for none, row
+    PASSIVE_* mode, the row of its first step in passive_l / passive_f).
+    passive_l, passive_f (rows, M, U): the plans' passive runs' CE lengths and
+    tendon forces (internal_model._passive_tables); smin (M, U): each muscle's
+    suffix minima of its thresholds (_along_one).  The runs are independent: worker w runs
+    order[bounds[w]:bounds[w + 1]] one after another, the workers in parallel, so
+    each run's arithmetic is the one it has alone and only the scheduling differs
+    (feedforward's batch learning)."""
     for w in prange(bounds.shape[0] - 1):
         for q in range(bounds[w], bounds[w + 1]):
             r = order[q]
-            _along_one(r, dt, e, lmtc, vmtc, runs[r, 0], runs[r, 1], runs[r, 2], runs[r, 3], mus, st, force, damping)
+            _along_one(r, dt, e, lmtc, vmtc, runs[r, 0], runs[r, 1], runs[r, 2], runs[r, 3], runs[r, 4], runs[r, 5],
+                       mus, st, force, damping, passive_l, passive_f, smin)

@@ -316,6 +316,71 @@ def apply_common_input(i, k, e, keys, ci, mp):
         e[m] = min(max(e[m] * (1.0 + sd * y), 0.0), emax)
 
 
+@ijit
+def rate_units(nu, em, rv, st, i, m, gain, mfr, frmax, t_end, pulse):
+    """A rate-mode muscle's discharge pass (the internal model's: continuous
+    stimulation at the noise-free mean rate, no discharges) at excitation em, over
+    its units 0 .. nu - 1: thresholds rv, and the rows of st (UnitState) at [i, m]
+    (indexed in full, as contract_units does); branch-free (select), so the loop
+    vectorises."""
+    for u in range(nu):
+        r = rv[u]
+        on = em >= r
+        st.n[i, m, u] = select(on, 0.5 * min(gain * (em - r) + mfr, frmax) / frmax, 0.0)
+        st.tn[i, m, u] = select(on, t_end, np.inf)
+        st.out_s[i, m, u] = 0
+        st.out_j[i, m, u] = select(pulse, 0.0, st.out_j[i, m, u])
+
+
+@ijit
+def contract_units(nu, dt, lm, vm, st, fmax, kse, i, m, mp):
+    """The contraction pass of one muscle's units 0 .. nu - 1 (docs/model.md#motor-unit):
+    gamma by explicit Euler, active state, tendon force, CE velocity and the CE's
+    step (ce_update), at musculotendon length lm (m) moving at vm (m/s); the state
+    rows of st (UnitState) at [i, m] are updated in place (indexed in full, not
+    through row views, which would take a reference count each per step).  Branch-free, so it
+    vectorises; each unit's arithmetic is its own (no lane depends on another)."""
+    slack, cmax, t_act, t_rel = mp[P_SLACK], mp[P_C], mp[P_TAU_ACT], mp[P_TAU_REL]
+    qrest = mp[P_QREST]
+    for u in range(nu):
+        lce = st.l[i, m, u]
+        gamma = st.g[i, m, u]
+        lse = lm - lce - slack
+        fse = kse[m, u] * lse * lse
+        fse = select(lse <= 0.0, 0.0, fse)  # written so a NaN length stays NaN (the guard sees it)
+        fiso = force_length(lce, mp)
+        q = active_state(gamma, lce, mp)
+        fq = q * fmax[m, u]
+        f = fse / fq
+        v, num, den = force_velocity(f, q, fiso, lce, mp)
+        # the step's stiffness z = zn / zd = -dt dv/dlce = dt (dv/df) 2 kse lse / (q Fmax),
+        # 0 where the tendon is slack (again so a NaN length stays NaN)
+        zn = dt * num * (2.0 * kse[m, u] * lse)
+        zn = select(lse <= 0.0, 0.0, zn)
+        zd = den * fq
+        cn = cmax * st.n[i, m, u]
+        tau = select(cn >= gamma, t_act, t_rel)
+        st.g[i, m, u] = gamma + dt * (cn - gamma) / tau + st.out_j[i, m, u]  # "interval": + 0.0, exactly gamma's step
+        # a resting unit (q <= qrest; never with the paper's q0 floor, qrest = -1):
+        # no force, and its CE follows l_mtc with the tendon at slack (f, v above
+        # are 0/0 there and discarded by the select, which keeps the loop SIMD)
+        rest = q <= qrest
+        lnew = ce_update(lce, v, zn, zd, dt, vm)
+        st.l[i, m, u] = select(rest, lm + dt * vm - slack, lnew)
+        st.out_q[i, m, u] = q
+        st.out_f[i, m, u] = select(rest, 0.0, fse)
+
+
+@ijit
+def force_sum(fv):
+    """A muscle's force: its units' tendon forces summed in unit order (an ordered
+    loop, so the rounding does not depend on vector width)."""
+    total = 0.0
+    for u in range(fv.shape[0]):
+        total += fv[u]
+    return total
+
+
 @jit
 def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
     """Trial i's muscles by one step dt from time t (s).
@@ -359,8 +424,6 @@ def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
     n, tn, c, out_s, out_j = st.n, st.tn, st.c, st.out_s, st.out_j
     g, l, out_f, out_q = st.g, st.l, st.out_f, st.out_q
     gain, mfr, frmax, refr = mp[P_GAIN], mp[P_MFR], mp[P_FRMAX], mp[P_REFR]
-    slack, cmax, t_act, t_rel = mp[P_SLACK], mp[P_C], mp[P_TAU_ACT], mp[P_TAU_REL]
-    qrest = mp[P_QREST]
     # pool.stimulation (docs/model.md#stimulation-pulse): under "pulse" each discharge
     # raises gamma by jump (mol/l; times pool.pulse_area's factor) after the step it falls
     # in, no nFR held between them; under "interval" the held nFR is the stimulation (the paper)
@@ -377,14 +440,9 @@ def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
         cv = mus.isi_cv[m]
         rate = mus.rate_mode[m] != 0
         # a Hill-only muscle (the internal model's): continuous stimulation at the
-        # noise-free mean rate, no discharges; a loop of its own, branch-free (select), so it vectorises
-        for u in range(nu if rate else 0):
-            r = rv[u]
-            on = em >= r
-            nv[u] = select(on, 0.5 * min(gain * (em - r) + mfr, frmax) / frmax, 0.0)
-            tv[u] = select(on, t_end, np.inf)
-            sv[u] = 0
-            jv[u] = select(pulse, 0.0, jv[u])
+        # noise-free mean rate, no discharges
+        if rate:
+            rate_units(nu, em, rv, st, i, m, gain, mfr, frmax, t_end, pulse)
         for u in range(0 if rate else nu):
             spiked = 0
             r = rv[u]
@@ -416,39 +474,8 @@ def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
             sv[u] = spiked
             if pulse and not spiked:
                 jv[u] = 0.0
-        gv, lv, fv, qv, fm, ks = g[i, m], l[i, m], out_f[i, m], out_q[i, m], fmax[m], kse[m]
-        vm = vmtc[m]
-        for u in range(nu):
-            lce = lv[u]
-            gamma = gv[u]
-            lse = lm - lce - slack
-            fse = ks[u] * lse * lse
-            fse = select(lse <= 0.0, 0.0, fse)  # written so a NaN length stays NaN (the guard sees it)
-            fiso = force_length(lce, mp)
-            q = active_state(gamma, lce, mp)
-            fq = q * fm[u]
-            f = fse / fq
-            v, num, den = force_velocity(f, q, fiso, lce, mp)
-            # the step's stiffness z = zn / zd = -dt dv/dlce = dt (dv/df) 2 kse lse / (q Fmax),
-            # 0 where the tendon is slack (again so a NaN length stays NaN)
-            zn = dt * num * (2.0 * ks[u] * lse)
-            zn = select(lse <= 0.0, 0.0, zn)
-            zd = den * fq
-            cn = cmax * nv[u]
-            tau = select(cn >= gamma, t_act, t_rel)
-            gv[u] = gamma + dt * (cn - gamma) / tau + jv[u]  # "interval": + 0.0, exactly gamma's step
-            # a resting unit (q <= qrest; never with the paper's q0 floor, qrest = -1):
-            # no force, and its CE follows l_mtc with the tendon at slack (f, v above
-            # are 0/0 there and discarded by the select, which keeps the loop SIMD)
-            rest = q <= qrest
-            lnew = ce_update(lce, v, zn, zd, dt, vm)
-            lv[u] = select(rest, lm + dt * vm - slack, lnew)
-            qv[u] = q
-            fv[u] = select(rest, 0.0, fse)
-        total = 0.0
-        for u in range(nu):
-            total += fv[u]
-        force[m] = total
+        contract_units(nu, dt, lm, vmtc[m], st, fmax, kse, i, m, mp)
+        force[m] = force_sum(out_f[i, m])
 
 
 @jit

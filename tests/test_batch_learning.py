@@ -52,16 +52,29 @@ def sequential(setup):
 
 @pytest.fixture
 def calls(monkeypatch):
-    """The runs in each call of the batch kernel: [(runs, their lengths)]."""
-    seen = []
+    """The runs in each call of the batch kernel: [(runs, their lengths)], but for the
+    calls that record the plans' passive runs (their lengths in calls.passive)."""
+    seen = Calls()
     real = K.run_muscles_along_many
 
     def counting(dt, e, lmtc, vmtc, runs, *rest):
-        seen.append((runs.shape[0], sorted(int(n) for n in runs[:, 2])))
+        lens = sorted(int(n) for n in runs[:, 2])
+        if np.all(runs[:, 4] == K.PASSIVE_RECORD):
+            seen.passive.append(lens)
+        else:
+            # every run without damping follows its plan's passive run where it can
+            assert np.all((runs[:, 4] == K.PASSIVE_READ) == (runs[:, 3] < 0))
+            seen.append((runs.shape[0], lens))
         return real(dt, e, lmtc, vmtc, runs, *rest)
 
     monkeypatch.setattr(K, "run_muscles_along_many", counting)
     return seen
+
+
+class Calls(list):
+    def __init__(self):
+        super().__init__()
+        self.passive = []
 
 
 def same(a, b):
@@ -75,6 +88,7 @@ def test_a_plans_levels_learned_together_equal_the_sequential_learning(setup, se
     # the levels' runs went together: every learning iteration's LEVELS runs in one
     # call, then the damping run, then each segment's LEVELS candidates
     assert calls and calls[0][0] == LEVELS and max(n for n, _ in calls) == LEVELS
+    assert calls.passive == [[j[2].size]]  # the plan's passive run, made once
     assert same(bat, sequential[0]) and bat[1]["cocontraction_levels"] == LEVELS
     # the comparison sees a difference: a plan whose torque differs at its last step
     # alone (every level's learning and the schedule's last segment see it) is another
@@ -92,6 +106,7 @@ def test_two_plans_learned_together_equal_each_learned_alone(setup, sequential, 
     n0, n1 = (j[2].size for j in jobs)
     both = sorted((n0,) * LEVELS + (n1,) * LEVELS)
     assert n0 != n1 and sum(lens == both for _, lens in calls) == ff.FF_ITERATIONS
+    assert calls.passive == [sorted((n0, n1))]  # both plans' passive runs, in one call
     assert same(bat[0], sequential[0]) and same(bat[1], sequential[1])
 
 
@@ -122,3 +137,44 @@ def test_a_sweep_learns_each_plan_once(no_plan_store, monkeypatch):
     r = ne.sweep(m, speeds=(20.0,), resistances=(0.0, 0.5), amplitude_deg=70.0, trials=1)
     assert len(learned) == 2  # two plans (the resistance changes the torque), each learned once
     assert [c["feedforward"]["model"] for c in r.run["conditions"]] == ["dynamic", "dynamic"]
+
+
+@pytest.mark.parametrize("stimulation", ["interval", "pulse"])
+def test_runs_along_the_passive_run_equal_the_full_kernel(stimulation):
+    """The batch's runs take the units not yet recruited along the plan's passive run
+    (kernels.muscles_step_tabled) and step only the others: forces and every state
+    array must equal the full kernel's (SequentialRuns, kernels.run_muscles_along)
+    bit for bit, for fresh runs whose excitation recruits units as it rises, falls
+    and rises again, for a run continued from another's state (a unit recruited and
+    then derecruited is no longer on the passive run), and for each muscle alone."""
+    from neuroelbow import internal_model as im
+
+    params = ModelParams.from_dict({"pool": {"stimulation": stimulation}})
+    plant = Plant.load(params.plant)
+    n = 1500
+    t = np.arange(n) * plant.dt
+    theta = np.radians(60.0 + 20.0 * np.clip(t - 0.2, 0.0, 1.0))
+    model = im.InternalModel(params, plant, theta, np.gradient(theta, plant.dt), plant.dt)
+    ramp = np.stack([2.0 + 30.0 * np.sin(np.pi * t / t[-1]) ** 2, 3.0 + 10.0 * t / t[-1]], axis=1)
+    hold = np.full((n, 2), 4.0)
+    seq, bat = im.SequentialRuns(), im.BatchRuns()
+    a = [im.ModelRun(model, E) for E in (ramp, hold, ramp[::-1].copy())]
+    fs, fb = seq.run(a), bat.run(a)
+    assert all(np.array_equal(x, y) for x, y in zip(fs, fb))
+    # continued from a state, from step 500 of the plan: the first run's own state
+    # at its step 500, in both (each advances its copy in place)
+    k0 = 500
+    runs = []
+    for _ in range(2):
+        mus, st = model.start(ramp[0])
+        model.forces(ramp[:k0], (mus, st))
+        runs.append((mus, st))
+    rest = ramp[k0:][::-1].copy()
+    (gs,), (gb,) = seq.run([im.ModelRun(model, rest, runs[0], k0)]), bat.run([im.ModelRun(model, rest, runs[1], k0)])
+    assert np.array_equal(gs, gb)
+    for x, y in zip(runs[0][1], runs[1][1]):
+        assert np.array_equal(x, y)
+    # the comparison sees a difference: a run whose excitation differs at one step
+    other = ramp.copy()
+    other[700, 0] += 1e-6
+    assert not np.array_equal(bat.run([im.ModelRun(model, other)])[0], fb[0])

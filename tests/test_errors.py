@@ -365,9 +365,10 @@ def test_the_estimate_s_learning_term_grows_with_the_plan_s_steps():
     dt, U = m.plant.dt, m.params.pool.n_units
     learn = [feedforward.learning_bytes(m.params, n, dt) for n in (10 ** 6, 2 * 10 ** 6, 4 * 10 ** 6)]
     assert 0 < learn[0] < learn[1] < learn[2]
-    # linear in the steps, ~1 kB per step (9 levels; measured ~1.0 kB, with a margin)
+    # linear in the steps, ~3 kB per step (9 levels and the plan's passive run, 1.9 kB
+    # of it; measured ~3.0 kB: feedforward.FF_LEARN_BYTES_PER_STEP)
     assert learn[2] - learn[1] == pytest.approx(2 * (learn[1] - learn[0]), rel=1e-6)
-    assert 1000 <= (learn[1] - learn[0]) / 10 ** 6 <= 2000
+    assert 3000 <= (learn[1] - learn[0]) / 10 ** 6 <= 4000
     # one trial of a long plan: the learning dominates the estimate, and it grows with the steps
     est = [engine.estimate_run_bytes(1, n, U, plan=True, learn_bytes=b)
            for n, b in zip((10 ** 6, 2 * 10 ** 6), learn[:2])]
