@@ -94,6 +94,53 @@ FF_CUTOFF_HZ = 5.0
 # steps' ~1-2 N, within 5 iterations at every plan we tried (5-20 deg/s, 0-8 N m)
 FF_ITERATIONS = 8
 
+# The Q filter at the learning's own step (FF_CUTOFF_HZ at FF_LEARN_DT_S), as numbers:
+# scipy.signal.butter(2, FF_CUTOFF_HZ, fs=1 / FF_LEARN_DT_S, output="sos") and its
+# sosfilt_zi (tests/test_feedforward.py checks them against scipy's), so that a
+# learning does not import scipy.signal (0.9 s of a new process: it imports scipy.stats)
+_Q_SOS = np.array([[0.00024135904904198078, 0.00048271809808396156, 0.00024135904904198078, 1.0,
+                    -1.9555782403150352, 0.9565436765112031]])
+_Q_ZI = np.array([[0.9997586409510306, -0.9563023174622306]])
+
+
+def q_filter(cutoff_hz: float, dt: float):
+    """(sos, zi): the learning's zero-phase low-pass (the "Q filter"), a 2nd-order
+    Butterworth at cutoff_hz for samples dt (s) apart, as second-order sections and
+    sosfilt_zi's initial states (scipy.signal's, which it imports only for a cutoff
+    or step other than the learning's own)."""
+    if cutoff_hz == FF_CUTOFF_HZ and dt == FF_LEARN_DT_S:
+        return _Q_SOS, _Q_ZI
+    from scipy import signal
+
+    sos = signal.butter(2, cutoff_hz, fs=1.0 / dt, output="sos")
+    return sos, signal.sosfilt_zi(sos)
+
+
+def zero_phase(sos, zi, x):
+    """scipy.signal.sosfiltfilt(sos, x, axis=0) of x (n,) or (n, C), bit for bit: its
+    odd extension by 3 x (2 S + 1) samples (less the sections' zero coefficients),
+    a forward and a backward pass (kernels.sos_pass, scipy's loop) each started at
+    zi times the first sample; zi: sosfilt_zi(sos) (q_filter)."""
+    x = np.asarray(x, float)
+    col = x.ndim == 1
+    x2 = x[:, None] if col else x
+    S = sos.shape[0]
+    edge = 3 * (2 * S + 1 - min(int((sos[:, 2] == 0).sum()), int((sos[:, 5] == 0).sum())))
+    if x2.shape[0] <= edge:
+        raise ValueError(f"The length of the input vector x must be greater than padlen, which is {edge}.")
+    ext = np.concatenate((2 * x2[:1] - x2[edge:0:-1], x2, 2 * x2[-1:] - x2[-2:-(edge + 2):-1]), axis=0)
+    z3 = zi.reshape(S, 2, 1)
+
+    def run(y):  # one pass, from zi times y's first sample (sosfilt's zi * x_0)
+        y = np.array(y, order="C")
+        z = np.ascontiguousarray((z3 * y[:1]).transpose(2, 0, 1))
+        K.sos_pass(sos, y, z)
+        return y
+
+    y = run(ext)
+    y = run(y[::-1])[::-1][edge:-edge]
+    return y[:, 0] if col else y
+
 
 def feedforward_excitation(params, plant, theta, w, f_need, *, lead_s=FF_LEAD_S, gain=FF_GAIN,
                            cutoff_hz=FF_CUTOFF_HZ, iterations=FF_ITERATIONS, dt=None):
@@ -138,8 +185,6 @@ def _learn_levels(params, plant, theta, w, f_needs, runs, *, lead_s=FF_LEAD_S, g
     residual, the last run (of the final E, for the residual alone) is not made and
     the forces and residuals are None.  model: the InternalModel of this plan at dt,
     when the caller has one (so its passive run is made once)."""
-    from scipy import signal
-
     dt = plant.dt if dt is None else dt
     # the internal model is noise-free: no common synaptic input either
     if model is None:
@@ -149,20 +194,20 @@ def _learn_levels(params, plant, theta, w, f_needs, runs, *, lead_s=FF_LEAD_S, g
     e_targets = [_einv(f, lm, table, grid) for f in f_needs]
     Es = [e.copy() for e in e_targets]
     d = max(1, int(round(lead_s / dt)))
-    sos = signal.butter(2, cutoff_hz, fs=1.0 / dt, output="sos")
+    sos, zi = q_filter(cutoff_hz, dt)
     Fs = None
     for it in range(iterations + 1 if residual else iterations):
         Fs = runs.run([ModelRun(model, E) for E in Es])
         if it == iterations:
             break
         for E, e_target, F in zip(Es, e_targets, Fs):
-            dE = signal.sosfiltfilt(sos, e_target - _einv(F, lm, table, grid), axis=0)
+            dE = zero_phase(sos, zi, e_target - _einv(F, lm, table, grid))
             E[:-d] += gain * dE[d:]
             E[-d:] += gain * dE[-1:]
             np.clip(E, 0.0, 100.0, out=E)
     if not residual:
         return Es, None, None
-    errs = [float(np.abs(signal.sosfiltfilt(sos, f - F, axis=0)).max()) for f, F in zip(f_needs, Fs)]
+    errs = [float(np.abs(zero_phase(sos, zi, f - F)).max()) for f, F in zip(f_needs, Fs)]
     return Es, Fs, errs
 
 

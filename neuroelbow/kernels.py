@@ -409,6 +409,24 @@ def first_uniforms(keys, out):
         out[i] = phase_uniform(keys[i], np.uint64(0))
 
 
+@jit
+def sos_pass(sos, x, z):
+    """scipy.signal.sosfilt's loop, in place: each column of x (n, C) through the
+    second-order sections sos (S, 6; a0 = 1) in direct form II transposed, one
+    sample after another, from the states z (C, S, 2) (updated).  The same
+    operations in the same order as scipy's, so the same numbers
+    (feedforward.zero_phase, which the feed-forward's Q filter uses)."""
+    for i in range(x.shape[1]):
+        for n in range(x.shape[0]):
+            x_cur = x[n, i]
+            for s in range(sos.shape[0]):
+                x_new = sos[s, 0] * x_cur + z[i, s, 0]
+                z[i, s, 0] = sos[s, 1] * x_cur - sos[s, 4] * x_new + z[i, s, 1]
+                z[i, s, 1] = sos[s, 2] * x_cur - sos[s, 5] * x_new
+                x_cur = x_new
+            x[n, i] = x_cur
+
+
 # ========================================================================================
 # The controller's internal model: many runs in one parallel call
 # ========================================================================================

@@ -78,3 +78,30 @@ def test_learning_cuts_the_static_inverse_force_error(params, plant):
     _, learned = mv.feedforward_excitation(params, plant, theta, w, f_need)
     _, static = mv.feedforward_excitation(params, plant, theta, w, f_need, iterations=0)
     assert learned["residual_force_error_n"] < 0.5 * static["residual_force_error_n"], (learned, static)
+
+
+def test_the_q_filter_is_scipy_s_bit_for_bit():
+    """The learning's zero-phase low-pass (feedforward.q_filter, zero_phase) stands in
+    for scipy.signal.butter / sosfiltfilt so that a learning does not import
+    scipy.signal: its numbers must be scipy's exactly (the learned plans depend on
+    every bit), for the learning's own design and for another, on columns and on a
+    vector, and scipy's refusal of a too-short input is kept."""
+    from scipy import signal
+
+    from neuroelbow import feedforward as ff
+
+    sos, zi = ff.q_filter(ff.FF_CUTOFF_HZ, ff.FF_LEARN_DT_S)
+    ref = signal.butter(2, ff.FF_CUTOFF_HZ, fs=1.0 / ff.FF_LEARN_DT_S, output="sos")
+    assert np.array_equal(sos, ref) and np.array_equal(zi, signal.sosfilt_zi(ref))
+    rng = np.random.default_rng(3)
+    for design in ((sos, zi), ff.q_filter(12.0, 2e-3)):
+        for x in (rng.normal(size=(5000, 2)).cumsum(axis=0), rng.normal(size=777), rng.normal(size=(16, 3))):
+            got = ff.zero_phase(*design, x)
+            assert np.array_equal(got, signal.sosfiltfilt(design[0], x, axis=0))
+    # the comparison sees a difference: one sample changed changes the output
+    x = rng.normal(size=(400, 2))
+    y = x.copy()
+    y[200, 1] += 1e-9
+    assert not np.array_equal(ff.zero_phase(sos, zi, x), ff.zero_phase(sos, zi, y))
+    with pytest.raises(ValueError, match="padlen"):
+        ff.zero_phase(sos, zi, np.ones(9))
