@@ -194,21 +194,6 @@ class BatchRuns:
             self._cv.notify_all()
 
 
-def _workers(lengths, n):
-    """(order, bounds): the runs (their lengths) dealt to n workers, longest first,
-    each to the least loaded one (ties to the first): worker w runs
-    order[bounds[w]:bounds[w + 1]]."""
-    load = [0] * n
-    lists = [[] for _ in range(n)]
-    for r in sorted(range(len(lengths)), key=lambda r: -lengths[r]):
-        w = load.index(min(load))
-        lists[w].append(r)
-        load[w] += lengths[r]
-    order = np.array([r for lst in lists for r in lst], dtype=np.int64)
-    bounds = np.concatenate([[0], np.cumsum([len(lst) for lst in lists])]).astype(np.int64)
-    return order, bounds
-
-
 _STATE_ROWS = ("g", "l", "n", "tn", "c", "out_f", "out_q", "out_s", "out_j")
 
 
@@ -263,8 +248,7 @@ def _run_group(reqs):
     E = np.ascontiguousarray(np.concatenate([q.E for q in reqs]), float)
     F = np.empty_like(E)
     D = np.empty((int(d_off[-1]), 2))
-    order, bounds = _workers(lens, min(n, K.get_num_threads()))
-    K.run_muscles_along_many(model0.dt, E, lm, vm, runs, order, bounds, mus, st, F, D, p_l, p_f, _smin(mus))
+    K.run_muscles_along_many(model0.dt, E, lm, vm, runs, mus, st, F, D, p_l, p_f, _smin(mus))
     out = []
     for r, q in enumerate(reqs):
         f = F[e_off[r]:e_off[r + 1]]
@@ -331,8 +315,7 @@ def _passive_tables(models):
         runs = np.array([[off[i], off[i], lens[i], -1, PASSIVE_RECORD, r0] for i, (_, r0) in enumerate(todo)],
                         dtype=np.int64)
         E = np.zeros((int(off[-1]), 2))
-        order, bounds = _workers(lens, min(len(todo), K.get_num_threads()))
-        K.run_muscles_along_many(model0.dt, E, lm, vm, runs, order, bounds, mus, st, np.empty_like(E),
+        K.run_muscles_along_many(model0.dt, E, lm, vm, runs, mus, st, np.empty_like(E),
                                  np.empty((0, 2)), lengths, forces, _smin(mus))
     return lengths, forces, at
 

@@ -565,22 +565,29 @@ def _along_one(r, dt, e, lmtc, vmtc, e0, l0, nsteps, d0, pmode, p0, mus, st, for
                 passive_l[p0 + nsteps, m, u] = st.l[r, m, u]
 
 
-@pjit
-def run_muscles_along_many(dt, e, lmtc, vmtc, runs, order, bounds, mus, st, force, damping, passive_l, passive_f,
-                           smin):
+@jit
+def _along_block(q0, q1, order, dt, e, lmtc, vmtc, runs, mus, st, force, damping, passive_l, passive_f, smin):
+    """Runs order[q0:q1] of run_muscles_along_many, one after another (one GIL-free call)."""
+    for q in range(q0, q1):
+        r = order[q]
+        _along_one(r, dt, e, lmtc, vmtc, runs[r, 0], runs[r, 1], runs[r, 2], runs[r, 3], runs[r, 4], runs[r, 5],
+                   mus, st, force, damping, passive_l, passive_f, smin)
+
+
+def run_muscles_along_many(dt, e, lmtc, vmtc, runs, mus, st, force, damping, passive_l, passive_f, smin):
     """Many runs of the controller's internal model (run_muscles_along) in one call:
     run r is trial r of mus / st (the state, updated in place), its row runs[r] =
     (first row of its excitations e and forces force, first row of its lmtc / vmtc,
-    its number of steps, first row of its damping in damping or -1 for none, row
+    its number of steps, first row of its damping in damping or -1 for none, its
     PASSIVE_* mode, the row of its first step in passive_l / passive_f).
     passive_l, passive_f (rows, M, U): the plans' passive runs' CE lengths and
     tendon forces (internal_model._passive_tables); smin (M, U): each muscle's
-    suffix minima of its thresholds (_along_one).  The runs are independent: worker w runs
-    order[bounds[w]:bounds[w + 1]] one after another, the workers in parallel, so
+    suffix minima of its thresholds (_along_one).  The runs are independent: each
+    is one block of run_blocks, the longest first, to whichever thread is free, so
     each run's arithmetic is the one it has alone and only the scheduling differs
-    (feedforward's batch learning)."""
-    for w in prange(bounds.shape[0] - 1):
-        for q in range(bounds[w], bounds[w + 1]):
-            r = order[q]
-            _along_one(r, dt, e, lmtc, vmtc, runs[r, 0], runs[r, 1], runs[r, 2], runs[r, 3], runs[r, 4], runs[r, 5],
-                       mus, st, force, damping, passive_l, passive_f, smin)
+    (feedforward's batch learning).  Threads calling a compiled loop rather than a
+    parallel (prange) kernel: numba's parallel lowering took 7 s of a cold compile."""
+    order = np.argsort(-runs[:, 2], kind="stable").astype(np.int64)
+    n = order.shape[0]
+    run_blocks(lambda q0, q1: _along_block(q0, q1, order, dt, e, lmtc, vmtc, runs, mus, st, force, damping,
+                                           passive_l, passive_f, smin), n, per_thread=max(1, n))
