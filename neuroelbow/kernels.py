@@ -430,7 +430,7 @@ def sos_pass(sos, x, z):
 # ========================================================================================
 # The controller's internal model: many runs in one parallel call
 # ========================================================================================
-@jit
+@ijit
 def muscles_step_tabled(i, t, dt, e, lmtc, vmtc, mus, st, force, passive_l, passive_f, k, first, nact, smin):
     """muscles_step_trial for trial i of a rate-mode run (the controller's internal
     model), its units from nact[m] on taken along the plan's passive run.
