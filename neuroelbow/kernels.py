@@ -75,7 +75,7 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 SOURCES_SHA256 = {
     "jit.py": "6584176715db78b76536794da26443195b1b8be99dce09e8f4d23b6af7af31cc",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
-    "muscle_kernels.py": "d0ca9b6cf9afab53aa6006683268d2a72412e9b9871bd57ec6f648a4801b055c",
+    "muscle_kernels.py": "fb7e8f7aa9c914ad44cf976d46f1a0058cbe64c201afd6923cb1d495377a251a",
     "control_kernels.py": "7f84176563f31f1239b8b08a66426b68ebda4c81d905ee969022cdb02fa456eb",
 }
 
@@ -431,7 +431,7 @@ def sos_pass(sos, x, z):
 # The controller's internal model: many runs in one parallel call
 # ========================================================================================
 @ijit
-def muscles_step_tabled(i, t, dt, e, lmtc, vmtc, mus, st, force, passive_l, passive_f, k, first, nact, smin):
+def muscles_step_tabled(i, t, dt, e, ke, lmtc, vmtc, kl, mus, st, force, passive_l, passive_f, k, first, nact, smin):
     """muscles_step_trial for trial i of a rate-mode run (the controller's internal
     model), its units from nact[m] on taken along the plan's passive run.
 
@@ -454,7 +454,7 @@ def muscles_step_tabled(i, t, dt, e, lmtc, vmtc, mus, st, force, passive_l, pass
     t_end = t + dt
     nu = rte.shape[1]
     for m in range(rte.shape[0]):
-        em = e[m]
+        em = e[ke, m]
         na = nact[m]
         while na < nu and smin[m, na] <= em:  # unit na leaves the passive run, in its state at this step
             st.l[i, m, na] = passive_l[k, m, na]
@@ -462,14 +462,14 @@ def muscles_step_tabled(i, t, dt, e, lmtc, vmtc, mus, st, force, passive_l, pass
                 st.g[i, m, na] = 0.0
             na += 1
         nact[m] = na
-        rate_units(na, em, rte[m], st, i, m, gain, mfr, frmax, t_end, pulse)
-        contract_units(na, dt, lmtc[m], vmtc[m], st, fmax, kse, i, m, mp)
+        rate_units(na, em, rte, st, i, m, gain, mfr, frmax, t_end, pulse)
+        contract_units(na, dt, lmtc[kl, m], vmtc[kl, m], st, fmax, kse, i, m, mp)
         total = 0.0
         for u in range(na):
             total += st.out_f[i, m, u]
         for u in range(na, nu):
             total += passive_f[k, m, u]
-        force[m] = total
+        force[ke, m] = total
 
 
 @jit
@@ -527,10 +527,8 @@ def _along_one(r, dt, e, lmtc, vmtc, e0, l0, nsteps, d0, pmode, p0, mus, st, for
                 na -= 1
             nact[m] = na
         for k in range(nsteps):
-            muscles_step_tabled(r, k * dt, dt, e[e0 + k], lmtc[l0 + k], vmtc[l0 + k], mus, st, f, passive_l,
+            muscles_step_tabled(r, k * dt, dt, e, e0 + k, lmtc, vmtc, l0 + k, mus, st, force, passive_l,
                                 passive_f, p0 + k, k == 0, nact, smin)
-            for m in range(e.shape[1]):
-                force[e0 + k, m] = f[m]
         finish_tabled(r, nsteps, mus, st, passive_l, passive_f, p0 + nsteps, nact)
         return
     record = pmode == PASSIVE_RECORD

@@ -317,14 +317,14 @@ def apply_common_input(i, k, e, keys, ci, mp):
 
 
 @ijit
-def rate_units(nu, em, rv, st, i, m, gain, mfr, frmax, t_end, pulse):
+def rate_units(nu, em, rte, st, i, m, gain, mfr, frmax, t_end, pulse):
     """A rate-mode muscle's discharge pass (the internal model's: continuous
     stimulation at the noise-free mean rate, no discharges) at excitation em, over
-    its units 0 .. nu - 1: thresholds rv, and the rows of st (UnitState) at [i, m]
+    its units 0 .. nu - 1: thresholds rte[m], and the rows of st (UnitState) at [i, m]
     (indexed in full, as contract_units does); branch-free (select), so the loop
     vectorises."""
     for u in range(nu):
-        r = rv[u]
+        r = rte[m, u]
         on = em >= r
         st.n[i, m, u] = select(on, 0.5 * min(gain * (em - r) + mfr, frmax) / frmax, 0.0)
         st.tn[i, m, u] = select(on, t_end, np.inf)
@@ -442,7 +442,7 @@ def muscles_step_trial(i, t, dt, e, lmtc, vmtc, mus, st, force):
         # a Hill-only muscle (the internal model's): continuous stimulation at the
         # noise-free mean rate, no discharges
         if rate:
-            rate_units(nu, em, rv, st, i, m, gain, mfr, frmax, t_end, pulse)
+            rate_units(nu, em, rte, st, i, m, gain, mfr, frmax, t_end, pulse)
         for u in range(0 if rate else nu):
             spiked = 0
             r = rv[u]
