@@ -56,7 +56,7 @@ class InternalModel:
         # the runs that may share one compiled call: the same muscle constants and step
         self.group = (self.params.muscle, self.params.pool, float(dt))
         # the plan's passive run (every excitation 0), where the batch keeps it:
-        # (lengths, forces, row) of a PassiveTables (_passive_tables)
+        # (lengths, forces, first row) in _passive_tables' tables
         self._passive = None
 
     def start(self, e0):
