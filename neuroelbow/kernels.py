@@ -433,7 +433,9 @@ def sos_pass(sos, x, z):
 @ijit
 def muscles_step_tabled(i, t, dt, e, ke, lmtc, vmtc, kl, mus, st, force, passive_l, passive_f, k, first, nact, smin):
     """muscles_step_trial for trial i of a rate-mode run (the controller's internal
-    model), its units from nact[m] on taken along the plan's passive run.
+    model), its units from nact[m] on taken along the plan's passive run.  e, force
+    (rows, M): the excitations and the forces (written), at row ke; lmtc (m), vmtc
+    (m/s) (rows, M): at row kl (indexed in full: no per-step row views).
 
     In rate mode a unit below its threshold (E < RTE) is not stimulated (nFR = 0),
     so a unit that is in the passive run's state (gamma 0, its CE length the passive
