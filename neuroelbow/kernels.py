@@ -431,7 +431,7 @@ def sos_pass(sos, x, z):
 # The controller's internal model: many runs in one parallel call
 # ========================================================================================
 @ijit
-def muscles_step_tabled(i, t, dt, e, ke, lmtc, vmtc, kl, mus, st, force, passive_l, passive_f, k, first, nact, smin):
+def muscles_step_tabled(i, t, dt, e, ke, lmtc, vmtc, kl, mus, st, force, passive_l, passive_f, k, nact, smin):
     """muscles_step_trial for trial i of a rate-mode run (the controller's internal
     model), its units from nact[m] on taken along the plan's passive run.  e, force
     (rows, M): the excitations and the forces (written), at row ke; lmtc (m), vmtc
@@ -446,7 +446,7 @@ def muscles_step_tabled(i, t, dt, e, ke, lmtc, vmtc, kl, mus, st, force, passive
     nact[m] on (nact (M,), raised in place) all have RTE above every E so far and
     are not stepped: their forces are read from passive_f, in unit order in the
     muscle's sum, and a unit that leaves takes the passive run's state at this step
-    (first: this is the run's first step, where gamma is still the run's own).
+    (gamma +0: a -0 the run may start with steps to the same numbers).
     finish_tabled writes the others' state after the run's last step.  The results
     are muscles_step_trial's bit for bit; the cost falls with the units not
     recruited (about 60 % of them in the default flexion's learning)."""
@@ -460,8 +460,7 @@ def muscles_step_tabled(i, t, dt, e, ke, lmtc, vmtc, kl, mus, st, force, passive
         na = nact[m]
         while na < nu and smin[m, na] <= em:  # unit na leaves the passive run, in its state at this step
             st.l[i, m, na] = passive_l[k, m, na]
-            if not first:
-                st.g[i, m, na] = 0.0
+            st.g[i, m, na] = 0.0
             na += 1
         nact[m] = na
         rate_units(na, em, rte, st, i, m, gain, mfr, frmax, t_end, pulse)
@@ -475,16 +474,16 @@ def muscles_step_tabled(i, t, dt, e, ke, lmtc, vmtc, kl, mus, st, force, passive
 
 
 @jit
-def finish_tabled(i, nsteps, mus, st, passive_l, passive_f, k_end, nact):
+def finish_tabled(i, mus, st, passive_l, passive_f, k_end, nact):
     """The state of trial i's units still on the passive run (from nact[m] on) after a
-    tabled run of nsteps >= 1 steps whose last step read row k_end - 1 of the
-    passive run: what muscles_step_trial would have left there."""
+    tabled run whose last step read row k_end - 1 of the passive run: what
+    muscles_step_trial would have left there (gamma 0, so the active state is that
+    of gamma 0 at the last step's CE length)."""
     mp = mus.mp
     pulse = mp[P_STIM] == STIM_PULSE
     for m in range(mus.rte.shape[0]):
         for u in range(nact[m], mus.rte.shape[1]):
-            gamma = st.g[i, m, u] if nsteps == 1 else 0.0  # at the last step's start
-            st.out_q[i, m, u] = active_state(gamma, passive_l[k_end - 1, m, u], mp)
+            st.out_q[i, m, u] = active_state(0.0, passive_l[k_end - 1, m, u], mp)
             st.out_f[i, m, u] = passive_f[k_end - 1, m, u]
             st.l[i, m, u] = passive_l[k_end, m, u]
             st.g[i, m, u] = 0.0
@@ -530,8 +529,8 @@ def _along_one(r, dt, e, lmtc, vmtc, e0, l0, nsteps, d0, pmode, p0, mus, st, for
             nact[m] = na
         for k in range(nsteps):
             muscles_step_tabled(r, k * dt, dt, e, e0 + k, lmtc, vmtc, l0 + k, mus, st, force, passive_l,
-                                passive_f, p0 + k, k == 0, nact, smin)
-        finish_tabled(r, nsteps, mus, st, passive_l, passive_f, p0 + nsteps, nact)
+                                passive_f, p0 + k, nact, smin)
+        finish_tabled(r, mus, st, passive_l, passive_f, p0 + nsteps, nact)
         return
     record = pmode == PASSIVE_RECORD
     for k in range(nsteps):

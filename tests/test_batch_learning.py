@@ -139,17 +139,20 @@ def test_a_sweep_learns_each_plan_once(no_plan_store, monkeypatch):
     assert [c["feedforward"]["model"] for c in r.run["conditions"]] == ["dynamic", "dynamic"]
 
 
-@pytest.mark.parametrize("stimulation", ["interval", "pulse"])
-def test_runs_along_the_passive_run_equal_the_full_kernel(stimulation):
+@pytest.mark.parametrize("overrides", [{"pool": {"stimulation": "interval"}}, {"pool": {"stimulation": "pulse"}},
+                                       {"muscle": {"resting_active_state": "zero"}}],
+                         ids=["interval", "pulse", "resting-q-zero"])
+def test_runs_along_the_passive_run_equal_the_full_kernel(overrides):
     """The batch's runs take the units not yet recruited along the plan's passive run
     (kernels.muscles_step_tabled) and step only the others: forces and every state
     array must equal the full kernel's (SequentialRuns, kernels.run_muscles_along)
-    bit for bit, for fresh runs whose excitation recruits units as it rises, falls
+    bit for bit (both stimulation modes, and resting units at q = 0, where gamma's
+    sign of zero could show), for fresh runs whose excitation recruits units as it rises, falls
     and rises again, for a run continued from another's state (a unit recruited and
     then derecruited is no longer on the passive run), and for each muscle alone."""
     from neuroelbow import internal_model as im
 
-    params = ModelParams.from_dict({"pool": {"stimulation": stimulation}})
+    params = ModelParams.from_dict(overrides)
     plant = Plant.load(params.plant)
     n = 1500
     t = np.arange(n) * plant.dt
