@@ -72,8 +72,10 @@ def _inverse_table(params: ModelParams, r: float, lo: float, hi: float, nl: int 
     return InverseTable(table, np.array([lmin, lens[1] - lens[0], df]), mvc_ref)
 
 
-def _einv(force, lmtc, table, grid):
-    """The inverse static relation E(l_mtc, F) over arrays of one shape."""
+def static_excitation(force, lmtc, table, grid):
+    """The static inverse E(l_mtc, F): the excitation (0-100) whose static force at the
+    musculotendon length lmtc (m) is force (N), over arrays of one shape, read from the
+    inverse table's (table, grid) (inverse_table)."""
     f = np.ascontiguousarray(force, float)
     l = np.ascontiguousarray(np.broadcast_to(lmtc, f.shape), float)
     return K.interp_excitation_many(f.ravel(), l.ravel(), table, *grid).reshape(f.shape)
@@ -169,46 +171,64 @@ def feedforward_excitation(params, plant, theta, w, f_need, *, lead_s=FF_LEAD_S,
     low-passed force error of the internal model with E)."""
     runs, own = runs_for(True)
     try:
-        (E,), _, (err,) = _learn_levels(params, plant, theta, w, [f_need], runs, lead_s=lead_s, gain=gain,
-                                        cutoff_hz=cutoff_hz, iterations=iterations, dt=dt)
+        (E,), _, (err,), _ = learn_levels(params, plant, theta, w, [f_need], runs, lead_s=lead_s, gain=gain,
+                                          cutoff_hz=cutoff_hz, iterations=iterations, dt=dt)
     finally:
         if own:
             runs.leave()
     return E, {"iterations": iterations, "residual_force_error_n": err}
 
 
-def _learn_levels(params, plant, theta, w, f_needs, runs, *, lead_s=FF_LEAD_S, gain=FF_GAIN,
-                  cutoff_hz=FF_CUTOFF_HZ, iterations=FF_ITERATIONS, dt=None, residual=True, model=None):
+class Learned(NamedTuple):
+    """What learn_levels returns: each level's learned excitations, and what was asked besides."""
+
+    levels: list  # [E (nsteps, 2)]: each level's learned excitations
+    forces: list | None  # [the internal model's forces (nsteps, 2) with E] (None without residual)
+    residuals: list | None  # [the largest low-passed force error (N)] (None without residual)
+    also: list  # the results of the runs handed in with the first round (`also`)
+
+
+def learn_levels(params, plant, theta, w, f_needs, runs, *, lead_s=FF_LEAD_S, gain=FF_GAIN,
+                 cutoff_hz=FF_CUTOFF_HZ, iterations=FF_ITERATIONS, dt=None, residual=True, model=None,
+                 starts=None, also=()) -> Learned:
     """feedforward_excitation's learning of each of f_needs (its levels) side by side:
     every iteration runs all of them through runs (one compiled call in a batch).
-    Returns ([E], [the internal model's forces with E], [residual]); without
-    residual, the last run (of the final E, for the residual alone) is not made and
-    the forces and residuals are None.  model: the InternalModel of this plan at dt,
-    when the caller has one (so its passive run is made once)."""
+    Without residual, the last run (of the final E, for the residual alone) is not
+    made and the forces and residuals are None.  model: the InternalModel of this
+    plan at dt, when the caller has one (so its passive run is made once).  starts:
+    each level's first excitations (nsteps, 2), instead of the static inverse of its
+    forces (the co-contraction schedule's warm start, _schedule).  also: ModelRuns
+    that do not depend on this learning, handed in with its first round (the same
+    call: one round fewer; Learned.also their results)."""
     dt = plant.dt if dt is None else dt
     # the internal model is noise-free: no common synaptic input either
     if model is None:
         model = InternalModel(params, plant, theta, w, dt)
     table, grid, _ = inverse_table(model.params, plant)
     lm = model.lm
-    e_targets = [_einv(f, lm, table, grid) for f in f_needs]
-    Es = [e.copy() for e in e_targets]
+    e_targets = [static_excitation(f, lm, table, grid) for f in f_needs]
+    Es = [np.array(e, float) for e in (e_targets if starts is None else starts)]
     d = max(1, int(round(lead_s / dt)))
     sos, zi = q_filter(cutoff_hz, dt)
-    Fs = None
+    Fs, also = None, list(also)
+    also_out = [] if also else None
     for it in range(iterations + 1 if residual else iterations):
-        Fs = runs.run([ModelRun(model, E) for E in Es])
+        Fs = runs.run([ModelRun(model, E) for E in Es] + (also if it == 0 else []))
+        if it == 0 and also:
+            Fs, also_out = Fs[:len(Es)], Fs[len(Es):]
         if it == iterations:
             break
         for E, e_target, F in zip(Es, e_targets, Fs):
-            dE = zero_phase(sos, zi, e_target - _einv(F, lm, table, grid))
+            dE = zero_phase(sos, zi, e_target - static_excitation(F, lm, table, grid))
             E[:-d] += gain * dE[d:]
             E[-d:] += gain * dE[-1:]
             np.clip(E, 0.0, 100.0, out=E)
+    if also and not also_out:  # no round was made
+        also_out = runs.run(also)
     if not residual:
-        return Es, None, None
+        return Learned(Es, None, None, also_out or [])
     errs = [float(np.abs(zero_phase(sos, zi, f - F)).max()) for f, F in zip(f_needs, Fs)]
-    return Es, Fs, errs
+    return Learned(Es, Fs, errs, also_out or [])
 
 
 # The co-contraction schedule (cocontraction_schedule; docs/model.md#cocontraction-schedule).  The
@@ -226,6 +246,24 @@ FF_CC_LEVELS = 9
 FF_CC_SEGMENT_S = 0.5
 FF_CC_CROSSFADE_S = 0.1
 FF_CC_SWITCH_DEG = 0.01
+# The levels' learning (_schedule): the nominal level (the middle one, at the plan's own
+# co-contraction) is learned from the static inverse for FF_ITERATIONS iterations; every
+# other level starts from the nominal level's learned excitations moved by the static
+# inverse's difference between the two levels' forces, E_j = E_nom + (E_static,j -
+# E_static,nom), and takes FF_CC_LEVEL_ITERATIONS iterations.  What the learning adds to
+# the static inverse (the lead over the activation, the force-velocity and tendon terms)
+# differs little between levels 2.5-10 % apart, so the warm start begins near the error
+# floor the recruitment steps set: the 8 other levels' largest low-passed force error,
+# the 50 -> 120 deg plan at 2 / 5 / 10 / 20 deg/s (mean over the levels, N), is 3.4 /
+# 4.8 / 6.7 / 9.7 from the static inverse and 1.8 / 1.8 / 2.0 / 1.8 after its 8
+# iterations; 2.0 / 1.8 / 1.9 / 1.9 from the warm start, 1.8 / 1.6 / 1.7 / 1.8 after one
+# iteration and 1.9 / 1.8 / 1.8 / 1.7 after two.  That peak is set by the steps; what the
+# arm follows is the schedule's lag, and there two iterations are needed: open loop, the
+# default 40 -> 80 deg plans at 2-10 deg/s against 1-4 N m track within 3.1 % (3.3 % with
+# 8 iterations per level), with one iteration the 5 deg/s, 4 N m plan runs 7.2 % fast.
+# A plan then takes 34 runs of the internal model instead of 82
+# (docs/model.md#cocontraction-schedule).
+FF_CC_LEVEL_ITERATIONS = 2
 
 
 def cocontraction_schedule(params, plant, theta, w, tau, cc, span_pct, dt=None, b_ext=0.0):
@@ -246,7 +284,8 @@ def cocontraction_schedule(params, plant, theta, w, tau, cc, span_pct, dt=None, 
     somewhere within +-10 % of the co-contraction both are in range.
 
     How: learn the excitations (feedforward_excitation) at FF_CC_LEVELS levels of
-    co-contraction; then run the internal model once more, and every FF_CC_SEGMENT_S
+    co-contraction (the nominal level from the static inverse, the others from the
+    nominal level's result: FF_CC_LEVEL_ITERATIONS); then run the internal model once more, and every FF_CC_SEGMENT_S
     choose the level that leaves the least lag at the segment's end (error feedback:
     the rule of a delta-sigma modulator, Inose, Yasuda & Murakami 1962).  The lag is
     the integral of the torque error over the joint's damping B(t) (the muscles'
@@ -260,11 +299,12 @@ def cocontraction_schedule(params, plant, theta, w, tau, cc, span_pct, dt=None, 
     start mispredicts the segment after a switch by up to 0.6 deg.  The first
     segment is chosen alike, each level starting at its own equilibrium.
 
-    Returns (E, info): info = {"iterations", "cocontraction_levels",
+    Returns (E, info): info = {"iterations", "cocontraction_level_iterations", "cocontraction_levels",
     "cocontraction_switches", "torque_impulse_error_max_nms" (the largest
     accumulated torque error of the internal model's run), "angle_lag_max_deg" (its
-    largest predicted lag)}.  Cost: 9 learnings of FF_ITERATIONS runs each, one run
-    for the damping and 9 candidate runs per segment: 82 runs of the internal model
+    largest predicted lag)}.  Cost: FF_ITERATIONS runs of the nominal level, 8 x
+    FF_CC_LEVEL_ITERATIONS of the others, one run for the damping and 9 candidate runs
+    per segment: 34 runs of the internal model
     (each round's runs in one compiled call over the cores: learn_plan's batch)."""
     r_f, r_e = plant.moment_arms_m
     dt = plant.dt if dt is None else dt
@@ -285,19 +325,30 @@ def cocontraction_schedule(params, plant, theta, w, tau, cc, span_pct, dt=None, 
 
 def _schedule(params, plant, theta, w, tau, ccs, factors, dt, b_ext, model, runs, torque_error):
     n = tau.size
-    # the levels' learnings are independent (each its own internal-model runs): learned
-    # side by side, each iteration's runs of every level in one call (runs)
-    levels, _, _ = _learn_levels(params, plant, theta, w, [muscle_forces(plant, tau, fac * ccs) for fac in factors],
-                                 runs, dt=dt, residual=False, model=model)
-    seg = max(1, int(round(FF_CC_SEGMENT_S / dt)))
-    xf = max(1, int(round(FF_CC_CROSSFADE_S / dt)))
-    starts = np.arange(0, n, seg)
     nominal = FF_CC_LEVELS // 2
+    # the nominal level learned from the static inverse, then the others warm-started
+    # from it (FF_CC_LEVEL_ITERATIONS), side by side: each iteration's runs of every
+    # level in one call (runs)
+    f_needs = [muscle_forces(plant, tau, fac * ccs) for fac in factors]
+    e_nom = learn_levels(params, plant, theta, w, [f_needs[nominal]], runs, dt=dt, residual=False,
+                         model=model).levels[0]
+    table, grid, _ = inverse_table(model.params, plant)
+    static = [static_excitation(f, model.lm, table, grid) for f in f_needs]
+    others = [j for j in range(FF_CC_LEVELS) if j != nominal]
     # the joint's damping along the plan (N m s/rad): the muscles' force-velocity
     # damping at the nominal level (the internal model's state) plus b_ext; a torque
     # error e then moves the damping-dominated arm at e / B, so the angle's lag is
-    # the integral of e / B, not of e (B is ~5 at rest and ~2 at 5 deg/s)
-    (_, D), = runs.run([ModelRun(model, levels[nominal], damping=True)])
+    # the integral of e / B, not of e (B is ~5 at rest and ~2 at 5 deg/s).  Its run
+    # reads the nominal level alone, so it goes with the other levels' first round
+    learned = learn_levels(params, plant, theta, w, [f_needs[j] for j in others], runs, dt=dt, residual=False,
+                           model=model, iterations=FF_CC_LEVEL_ITERATIONS,
+                           starts=[np.clip(e_nom + (static[j] - static[nominal]), 0.0, 100.0) for j in others],
+                           also=[ModelRun(model, e_nom, damping=True)])
+    levels = learned.levels[:nominal] + [e_nom] + learned.levels[nominal:]
+    (_, D), = learned.also
+    seg = max(1, int(round(FF_CC_SEGMENT_S / dt)))
+    xf = max(1, int(round(FF_CC_CROSSFADE_S / dt)))
+    starts = np.arange(0, n, seg)
     bj = joint_damping(plant, D) + np.broadcast_to(b_ext, tau.shape)
     E = np.empty((n, 2))
     switch_cost = math.radians(FF_CC_SWITCH_DEG)
@@ -331,7 +382,8 @@ def _schedule(params, plant, theta, w, tau, ccs, factors, dt, b_ext, model, runs
         worst = max(worst, float(np.abs(acc).max()))
         worst_nms = max(worst_nms, float(np.abs(imp).max()))
         lag, impulse = float(acc[-1]), float(imp[-1])
-    return E, {"iterations": FF_ITERATIONS, "cocontraction_levels": FF_CC_LEVELS,
+    return E, {"iterations": FF_ITERATIONS, "cocontraction_level_iterations": FF_CC_LEVEL_ITERATIONS,
+               "cocontraction_levels": FF_CC_LEVELS,
                "cocontraction_switches": switches, "torque_impulse_error_max_nms": worst_nms,
                "angle_lag_max_deg": math.degrees(worst)}
 
@@ -347,7 +399,8 @@ def plan_key(params, plant, theta, w, tau, cc, b_ext=0.0):
     h = hashlib.sha256()
     for a in (theta, w, tau, np.broadcast_to(cc, tau.shape), np.broadcast_to(b_ext, tau.shape)):
         h.update(np.ascontiguousarray(a, float).tobytes())
-    learning = (FF_LEAD_S, FF_GAIN, FF_CUTOFF_HZ, FF_ITERATIONS, FF_CC_LEVELS, FF_CC_SEGMENT_S, FF_CC_CROSSFADE_S,
+    learning = (FF_LEAD_S, FF_GAIN, FF_CUTOFF_HZ, FF_ITERATIONS, FF_CC_LEVELS, FF_CC_LEVEL_ITERATIONS,
+                FF_CC_SEGMENT_S, FF_CC_CROSSFADE_S,
                 FF_CC_SWITCH_DEG, FF_LEARN_DT_S)
     return (ident, plant.dt, plant.moment_arms_m, learning, h.hexdigest())
 

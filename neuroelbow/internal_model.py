@@ -58,6 +58,8 @@ class InternalModel:
         # the plan's passive run (every excitation 0), where the batch keeps it:
         # (lengths, forces, first row) in _passive_tables' tables
         self._passive = None
+        # the last concatenation of this and other models' plans for a batch (_plans_of)
+        self._plans = None
 
     def start(self, e0):
         """A fresh state in equilibrium at excitations e0 (2,) and the plan's first length."""
@@ -213,50 +215,65 @@ def _run_batch(reqs):
 def _run_group(reqs):
     model0 = reqs[0].model
     n = len(reqs)
-    # the plans' lengths and rates, each model's once
-    models, rows = {}, 0
-    for q in reqs:
-        if id(q.model) not in models:
-            models[id(q.model)] = (q.model, rows)
-            rows += q.model.lm.shape[0]
-    lm = np.concatenate([m.lm for m, _ in models.values()])
-    vm = np.concatenate([m.vm for m, _ in models.values()])
+    # the plans' lengths and rates, each model's once (the same models' concatenation
+    # is kept for the next rounds: a learning's rounds hand in runs of the same plans)
+    lm, vm, rows = _plans_of([q.model for q in reqs])
     # the passive runs of the models whose runs have no damping, in one pair of tables
     p_l, p_f, p_row = _passive_tables([q.model for q in reqs if not q.damping])
     # the runs' states: fresh ones in equilibrium (one build for all), the others copied in
     fresh = [r for r, q in enumerate(reqs) if q.run is None]
+    cont = [r for r, q in enumerate(reqs) if q.run is not None]
     e0 = np.array([reqs[r].E[0] for r in fresh]).reshape(-1, 2)
     lm0 = np.array([reqs[r].model.lm[0] for r in fresh]).reshape(-1, 2)
     mus, st0 = model0.start_many(e0, lm0)
     U = mus.rte.shape[1]
     st = K.UnitState(*(np.empty((n, 2, U), getattr(st0, f).dtype) for f in _STATE_ROWS), ci=np.zeros((n, 2, 2)))
-    for i, r in enumerate(fresh):
-        for f in _STATE_ROWS:
-            getattr(st, f)[r] = getattr(st0, f)[i]
-    for r, q in enumerate(reqs):
-        if q.run is not None:
-            for f in _STATE_ROWS:
-                getattr(st, f)[r] = getattr(q.run[1], f)[0]
+    for f in _STATE_ROWS:
+        a = getattr(st, f)
+        if fresh:
+            a[fresh] = getattr(st0, f)
+        if cont:
+            a[cont] = [getattr(reqs[r].run[1], f)[0] for r in cont]
     mus = mus._replace(keys=np.zeros((n, 2, U), np.uint64))
     lens = [q.E.shape[0] for q in reqs]
     e_off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
     d_lens = [q.E.shape[0] if q.damping else 0 for q in reqs]
     d_off = np.concatenate([[0], np.cumsum(d_lens)]).astype(np.int64)
-    runs = np.array([[e_off[r], models[id(q.model)][1] + q.k0, lens[r], d_off[r] if q.damping else -1,
+    runs = np.array([[e_off[r], rows[id(q.model)] + q.k0, lens[r], d_off[r] if q.damping else -1,
                       PASSIVE_NONE if q.damping else PASSIVE_READ, p_row.get(id(q.model), 0) + q.k0]
                      for r, q in enumerate(reqs)], dtype=np.int64)
     E = np.ascontiguousarray(np.concatenate([q.E for q in reqs]), float)
     F = np.empty_like(E)
     D = np.empty((int(d_off[-1]), 2))
     K.run_muscles_along_many(model0.dt, E, lm, vm, runs, mus, st, F, D, p_l, p_f, _smin(mus))
-    out = []
-    for r, q in enumerate(reqs):
-        f = F[e_off[r]:e_off[r + 1]]
-        if q.run is not None:  # the state advances in place, as forces() advances it
-            for fld in _STATE_ROWS:
-                getattr(q.run[1], fld)[0] = getattr(st, fld)[r]
-        out.append((f, D[d_off[r]:d_off[r + 1]]) if q.damping else f)
-    return out
+    for f in _STATE_ROWS:  # a continued run's state advances in place, as forces() advances it
+        a = getattr(st, f)
+        for r in cont:
+            getattr(reqs[r].run[1], f)[0] = a[r]
+    return [(F[e_off[r]:e_off[r + 1]], D[d_off[r]:d_off[r + 1]]) if q.damping else F[e_off[r]:e_off[r + 1]]
+            for r, q in enumerate(reqs)]
+
+
+def _plans_of(models):
+    """(lm, vm, {id(model): first row}): the lengths and rates of models' plans (each
+    model's once, in order of first appearance) concatenated; the last concatenation
+    is kept on the first model, with the models (so their ids stay theirs), and
+    returned again for the same models."""
+    seen = {}
+    for m in models:
+        seen.setdefault(id(m), m)
+    key = tuple(seen)
+    got = getattr(models[0], "_plans", None)
+    if got is not None and got[0] == key:
+        return got[2], got[3], got[4]
+    rows, at = {}, 0
+    for i, m in seen.items():
+        rows[i] = at
+        at += m.lm.shape[0]
+    lm = np.concatenate([m.lm for m in seen.values()])
+    vm = np.concatenate([m.vm for m in seen.values()])
+    models[0]._plans = (key, list(seen.values()), lm, vm, rows)
+    return lm, vm, rows
 
 
 PASSIVE_NONE, PASSIVE_READ, PASSIVE_RECORD = K.PASSIVE_NONE, K.PASSIVE_READ, K.PASSIVE_RECORD

@@ -85,9 +85,12 @@ def test_a_plans_levels_learned_together_equal_the_sequential_learning(setup, se
     params, plant = setup
     j = job(params, plant, PLANS[0])
     bat = ff.learn_plan(*j)
-    # the levels' runs went together: every learning iteration's LEVELS runs in one
-    # call, then the damping run, then each segment's LEVELS candidates
-    assert calls and calls[0][0] == LEVELS and max(n for n, _ in calls) == LEVELS
+    # the nominal level's FF_ITERATIONS runs, then the other levels' runs together
+    # (each of their FF_CC_LEVEL_ITERATIONS iterations in one call, the damping run
+    # with the first), then each segment's LEVELS candidates
+    it, lit = ff.FF_ITERATIONS, ff.FF_CC_LEVEL_ITERATIONS
+    assert [n for n, _ in calls[:it + lit]] == [1] * it + [LEVELS] + [LEVELS - 1] * (lit - 1)
+    assert {n for n, _ in calls[it + lit:]} == {LEVELS}
     assert calls.passive == [[j[2].size]]  # the plan's passive run, made once
     assert same(bat, sequential[0]) and bat[1]["cocontraction_levels"] == LEVELS
     # the comparison sees a difference: a plan whose torque differs at its last step
@@ -102,12 +105,42 @@ def test_two_plans_learned_together_equal_each_learned_alone(setup, sequential, 
     params, plant = setup
     jobs = [job(params, plant, p) for p in PLANS]
     bat = ff.learn_plans(jobs)
-    # both plans' levels in one call per learning round (runs of both lengths)
+    # both plans' levels in one call per learning round (runs of both lengths): the
+    # nominal levels', then the others'
     n0, n1 = (j[2].size for j in jobs)
-    both = sorted((n0,) * LEVELS + (n1,) * LEVELS)
-    assert n0 != n1 and sum(lens == both for _, lens in calls) == ff.FF_ITERATIONS
+    others = sorted((n0,) * (LEVELS - 1) + (n1,) * (LEVELS - 1))
+    assert n0 != n1 and sum(lens == sorted((n0, n1)) for _, lens in calls) == ff.FF_ITERATIONS
+    assert sum(lens == others for _, lens in calls) == ff.FF_CC_LEVEL_ITERATIONS - 1
+    assert sum(lens == sorted(others + [n0, n1]) for _, lens in calls) == 1  # with the damping runs
     assert calls.passive == [sorted((n0, n1))]  # both plans' passive runs, in one call
     assert same(bat[0], sequential[0]) and same(bat[1], sequential[1])
+
+
+def test_the_levels_start_from_the_nominal_level_s_learned_excitations(setup, few_levels, monkeypatch):
+    """The schedule learns its nominal level from the static inverse, then starts every
+    other level from it, moved by the static inverse's difference between the levels'
+    forces (feedforward.FF_CC_LEVEL_ITERATIONS)."""
+    params, plant = setup
+    seen = []
+    orig = ff.learn_levels
+
+    def learn(*a, **k):
+        out = orig(*a, **k)
+        seen.append((a[4], k.get("starts"), k.get("iterations", ff.FF_ITERATIONS), out.levels))
+        return out
+
+    monkeypatch.setattr(ff, "learn_levels", learn)
+    j = job(params, plant, PLANS[0])
+    ff.learn_plan(*j, batch=False)
+    ((f_nom,), none, it, (e_nom,)), (f_others, starts, lit, _) = seen
+    assert none is None and it == ff.FF_ITERATIONS and lit == ff.FF_CC_LEVEL_ITERATIONS and len(f_others) == 2
+    model = ff.InternalModel(params, plant, j[2], j[3], plant.dt)
+    table, grid, _ = ff.inverse_table(model.params, plant)
+    static = lambda f: ff.static_excitation(f, model.lm, table, grid)  # noqa: E731
+    for f, e0 in zip(f_others, starts):
+        assert np.array_equal(e0, np.clip(e_nom + (static(f) - static(f_nom)), 0.0, 100.0))
+    # the levels are the nominal one's co-contraction -+ the span
+    assert np.all(f_others[0][:, 1] < f_nom[:, 1]) and np.all(f_others[1][:, 1] > f_nom[:, 1])
 
 
 def test_learn_feedforwards_leaves_every_plan_learned_for_build_inputs(setup, sequential, few_levels, calls,

@@ -14,9 +14,9 @@ _spec.loader.exec_module(G)
 
 GOLDEN = json.loads(G.GOLDEN.read_text())
 # outputs added after the golden file was made, each alone (the simulation's numbers
-# unchanged, its histories' digests equal): the surface EMG's measures (per trial, per
-# level and condition as mean and SD, and as study-table columns)
-ADDED = {n + sd for n in ("emg_rms", "emg_mean_frequency_hz", "emg_cancellation_pct") for sd in ("", "_sd")}
+# unchanged, its histories' digests equal): none since its last rewrite (the warm-started
+# co-contraction levels, CHANGELOG.md), which took in the surface EMG's measures added before
+ADDED: set = set()
 CASES = G.cases()
 
 

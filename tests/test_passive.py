@@ -192,10 +192,15 @@ def test_passive_set_flexion_at_2_deg_s_finishes_and_tracks():
     """The passive set's 2 deg/s flexion, 50 -> 120 deg, 4 trials with the paper's
     ISI noise and feedback gains: every trial finishes inside the joint's range (a
     diverging loop leaves it, engine.SimulationError) with a finite CV (its mean speed
-    over the window at least half the target) and ends within 2 deg of the target (the
-    loop settles in the final hold; without the plan's spring compensation the
-    1 N m spring at 120 deg would leave it ~10 deg short against kp = 6), and the
-    trials' mean speed is within 20 % of the target.  Not asserted: a low CV.  The
+    over the window at least half the target) and ends near the target: the loop
+    settles in the final hold, where without the plan's spring compensation the 1 N m
+    spring at 120 deg would leave it ~10 deg short against kp = 6.  The final error
+    is noisy (the ISI noise through the lightly damped loop): 8 trials of seed 0 gave
+    |errors| of 0.4-2.3 deg (mean 1.1, SD 0.7) with the warm-started co-contraction
+    levels and 0.2-3.2 deg (mean 1.2, SD 1.0) with the levels learned from the static
+    inverse (signed SD 0.8 and 1.3 deg); so each trial within 4 deg (3 SD, well short of the 10 deg
+    miss) and their mean within 2 deg.  The trials' mean speed is within 20 % of the
+    target.  Not asserted: a low CV.  The
     joint's damping without the brake is ~0.35 N m s/rad (docs/model.md#damping-decomposition), and
     the speed fluctuates by several deg/s at the loop's 1.6 Hz mode (docs/model.md#passive-set-measured)."""
     p = load_named("passive")
@@ -205,7 +210,8 @@ def test_passive_set_flexion_at_2_deg_s_finishes_and_tracks():
     assert len(per) == 4
     for t in per:
         assert t["cv_speed_pct"] is not None and math.isfinite(t["cv_speed_pct"]), t
-        assert abs(t["final_angle_error_deg"]) <= 2.0, t
+        assert abs(t["final_angle_error_deg"]) <= 4.0, t
+    assert abs(sum(t["final_angle_error_deg"] for t in per) / len(per)) <= 2.0, per
     assert abs(res["mean_speed_deg_s"]["mean"] - 2.0) <= 0.4, res["mean_speed_deg_s"]
 
 

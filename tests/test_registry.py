@@ -17,24 +17,21 @@ STUDY_ROW = {"condition", "param_set", "trial", "seed", "stream", "speed_deg_s",
              "cocontraction_pct_mvc", "excitation", "target_mvc_pct",
              "excitation_used"}  # the level's excitation as run (the calibrated one for a %MVC level)
 ISO_ROW = {"level", "excitation", "target_mvc_pct", "trial"}
-# registered after the golden file was made (tests/test_golden.py's ADDED): the golden
-# rows lack them; tests/test_emg.py checks that live rows and tables hold them
-EMG = {n for n, _, _ in R.EMG_MEASURES}
 
 
 def test_flexion_rows_hold_exactly_the_registered_measures():
     for case in ("flexion_static_feedforward", "flexion_attribution_impedance", "flexion_passive_viscous"):
         for row in GOLDEN[case]["per_trial"]:
-            assert set(row) - FLEX_ROW == set(R.names("flex")) - EMG, case
+            assert set(row) - FLEX_ROW == set(R.names("flex")), case
     sweep = GOLDEN["sweep"]["per_trial"]
-    assert set(sweep) - FLEX_ROW == set(R.names("flex")) - EMG
+    assert set(sweep) - FLEX_ROW == set(R.names("flex"))
 
 
 def test_study_tables_hold_exactly_the_registered_measures_with_their_units():
     flex = set(GOLDEN["study_flex"]["trials"]) - STUDY_ROW
-    assert flex == set(R.names("flex", study=True)) - EMG == set(FLEX_UNITS) - EMG
+    assert flex == set(R.names("flex", study=True)) == set(FLEX_UNITS)
     iso = set(GOLDEN["study_isometric"]["trials"]) - STUDY_ROW
-    assert iso == set(R.names("isometric", study=True)) - EMG == set(ISO_UNITS) - EMG
+    assert iso == set(R.names("isometric", study=True)) == set(ISO_UNITS)
     conds = set(GOLDEN["study_flex"]["conditions"])
     assert set(FLEX_CONDITION_UNITS) <= conds and set(FLEX_CONDITION_UNITS) == set(R.names("flex", "condition"))
 
