@@ -250,23 +250,14 @@ FF_CC_LEVELS = 9
 FF_CC_SEGMENT_S = 0.5
 FF_CC_CROSSFADE_S = 0.1
 FF_CC_SWITCH_DEG = 0.01
-# The levels' learning (_schedule): the nominal level (the middle one, at the plan's own
-# co-contraction) is learned from the static inverse for FF_ITERATIONS iterations; every
-# other level starts from the nominal level's learned excitations moved by the static
-# inverse's difference between the two levels' forces, E_j = E_nom + (E_static,j -
-# E_static,nom), and takes FF_CC_LEVEL_ITERATIONS iterations.  What the learning adds to
-# the static inverse (the lead over the activation, the force-velocity and tendon terms)
-# differs little between levels 2.5-10 % apart, so the warm start begins near the error
-# floor the recruitment steps set: the 8 other levels' largest low-passed force error,
-# the 50 -> 120 deg plan at 2 / 5 / 10 / 20 deg/s (mean over the levels, N), is 3.4 /
-# 4.8 / 6.7 / 9.7 from the static inverse and 1.8 / 1.8 / 2.0 / 1.8 after its 8
-# iterations; 2.0 / 1.8 / 1.9 / 1.9 from the warm start, 1.8 / 1.6 / 1.7 / 1.8 after one
-# iteration and 1.9 / 1.8 / 1.8 / 1.7 after two.  That peak is set by the steps; what the
-# arm follows is the schedule's lag, and there two iterations are needed: open loop, the
-# default 40 -> 80 deg plans at 2-10 deg/s against 1-4 N m track within 3.1 % (3.3 % with
-# 8 iterations per level), with one iteration the 5 deg/s, 4 N m plan runs 7.2 % fast.
-# A plan then takes 34 runs of the internal model instead of 82
-# (docs/model.md#cocontraction-schedule).
+# The levels' learning (_schedule; docs/model.md#decision-level-warm-start): the nominal
+# level (the middle one, at the plan's own co-contraction) is learned from the static
+# inverse for FF_ITERATIONS iterations; every other level starts from its result moved
+# by the static inverse's difference between the two levels' forces, E_j = E_nom +
+# (E_static,j - E_static,nom), and takes FF_CC_LEVEL_ITERATIONS iterations.  The warm
+# start begins at the recruitment steps' error floor; two iterations track the default
+# plans open loop as 8 from the static inverse do (within 3.1 % against 3.3 %), one does
+# not (the 5 deg/s, 4 N m plan 7.2 % fast).  34 runs of the internal model per plan, not 82.
 FF_CC_LEVEL_ITERATIONS = 2
 
 
@@ -354,6 +345,9 @@ def _schedule(params, plant, theta, w, tau, ccs, factors, dt, b_ext, model, runs
     xf = max(1, int(round(FF_CC_CROSSFADE_S / dt)))
     starts = np.arange(0, n, seg)
     bj = joint_damping(plant, D) + np.broadcast_to(b_ext, tau.shape)
+    if not np.all(np.isfinite(bj)):  # a NaN lag would make every candidate's cost NaN and keep level 0
+        raise RuntimeError("the internal model's joint damping is not finite along the plan, so the "
+                           "co-contraction schedule cannot weigh its lag (a bug: please report it)")
     E = np.empty((n, 2))
     switch_cost = math.radians(FF_CC_SWITCH_DEG)
     cur, run, lag, impulse, worst, worst_nms, switches = nominal, None, 0.0, 0.0, 0.0, 0.0, 0

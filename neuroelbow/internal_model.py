@@ -218,8 +218,8 @@ def _run_group(reqs):
     # the plans' lengths and rates, each model's once (the same models' concatenation
     # is kept for the next rounds: a learning's rounds hand in runs of the same plans)
     lm, vm, rows = _plans_of([q.model for q in reqs])
-    # the passive runs of the models whose runs have no damping, in one pair of tables
-    p_l, p_f, p_row = _passive_tables([q.model for q in reqs if not q.damping])
+    # the passive runs of the models, in one pair of tables
+    p_l, p_f, p_row = _passive_tables([q.model for q in reqs])
     # the runs' states: fresh ones in equilibrium (one build for all), the others copied in
     fresh = [r for r, q in enumerate(reqs) if q.run is None]
     cont = [r for r, q in enumerate(reqs) if q.run is not None]
@@ -239,13 +239,13 @@ def _run_group(reqs):
     e_off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
     d_lens = [q.E.shape[0] if q.damping else 0 for q in reqs]
     d_off = np.concatenate([[0], np.cumsum(d_lens)]).astype(np.int64)
-    runs = np.array([[e_off[r], rows[id(q.model)] + q.k0, lens[r], d_off[r] if q.damping else -1,
-                      PASSIVE_NONE if q.damping else PASSIVE_READ, p_row.get(id(q.model), 0) + q.k0]
-                     for r, q in enumerate(reqs)], dtype=np.int64)
+    runs = np.array([[e_off[r], rows[id(q.model)] + q.k0, lens[r], d_off[r] if q.damping else -1, PASSIVE_READ,
+                      p_row[id(q.model)] + q.k0] for r, q in enumerate(reqs)], dtype=np.int64)
     E = np.ascontiguousarray(np.concatenate([q.E for q in reqs]), float)
-    F = np.empty_like(E)
-    D = np.empty((int(d_off[-1]), 2))
+    F = np.empty((2, E.shape[0]))
+    D = np.empty((2, int(d_off[-1])))
     K.run_muscles_along_many(model0.dt, E, lm, vm, runs, mus, st, F, D, p_l, p_f, _smin(mus))
+    F, D = np.ascontiguousarray(F.T), np.ascontiguousarray(D.T)
     for f in _STATE_ROWS:  # a continued run's state advances in place, as forces() advances it
         a = getattr(st, f)
         for r in cont:
@@ -276,7 +276,7 @@ def _plans_of(models):
     return lm, vm, rows
 
 
-PASSIVE_NONE, PASSIVE_READ, PASSIVE_RECORD = K.PASSIVE_NONE, K.PASSIVE_READ, K.PASSIVE_RECORD
+PASSIVE_READ, PASSIVE_RECORD = K.PASSIVE_READ, K.PASSIVE_RECORD
 
 
 def _smin(mus):
@@ -332,8 +332,8 @@ def _passive_tables(models):
         runs = np.array([[off[i], off[i], lens[i], -1, PASSIVE_RECORD, r0] for i, (_, r0) in enumerate(todo)],
                         dtype=np.int64)
         E = np.zeros((int(off[-1]), 2))
-        K.run_muscles_along_many(model0.dt, E, lm, vm, runs, mus, st, np.empty_like(E),
-                                 np.empty((0, 2)), lengths, forces, _smin(mus))
+        K.run_muscles_along_many(model0.dt, E, lm, vm, runs, mus, st, np.empty((2, E.shape[0])),
+                                 np.empty((2, 0)), lengths, forces, _smin(mus))
     return lengths, forces, at
 
 

@@ -75,7 +75,7 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 SOURCES_SHA256 = {
     "jit.py": "6584176715db78b76536794da26443195b1b8be99dce09e8f4d23b6af7af31cc",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
-    "muscle_kernels.py": "fb7e8f7aa9c914ad44cf976d46f1a0058cbe64c201afd6923cb1d495377a251a",
+    "muscle_kernels.py": "8d1fae565491b878cb420c0fec8c87f7378c4db520e91073e3e14246f2707877",
     "control_kernels.py": "7f84176563f31f1239b8b08a66426b68ebda4c81d905ee969022cdb02fa456eb",
 }
 
@@ -431,11 +431,11 @@ def sos_pass(sos, x, z):
 # The controller's internal model: many runs in one parallel call
 # ========================================================================================
 @ijit
-def muscles_step_tabled(i, t, dt, e, ke, lmtc, vmtc, kl, mus, st, force, passive_l, passive_f, k, nact, smin):
-    """muscles_step_trial for trial i of a rate-mode run (the controller's internal
-    model), its units from nact[m] on taken along the plan's passive run.  e, force
-    (rows, M): the excitations and the forces (written), at row ke; lmtc (m), vmtc
-    (m/s) (rows, M): at row kl (indexed in full: no per-step row views).
+def muscles_step_tabled(i, m, t, dt, em, lm, vm, mus, st, passive_l, passive_f, k, na, smin):
+    """muscles_step_trial for muscle m of trial i of a rate-mode run (the controller's
+    internal model), its units from na on taken along the plan's passive run; em,
+    lm (m), vm (m/s): the muscle's excitation, musculotendon length and its rate
+    over the step.  Returns (the muscle's force (N), the new na).
 
     In rate mode a unit below its threshold (E < RTE) is not stimulated (nFR = 0),
     so a unit that is in the passive run's state (gamma 0, its CE length the passive
@@ -443,150 +443,151 @@ def muscles_step_tabled(i, t, dt, e, ke, lmtc, vmtc, kl, mus, st, force, passive
     (every excitation 0; internal_model._passive_tables): passive_l[k] and
     passive_f[k] (M, U) are that run's CE lengths (m) and tendon forces (N) at this
     step's start.  smin (M, U): each muscle's suffix minima of RTE; the units from
-    nact[m] on (nact (M,), raised in place) all have RTE above every E so far and
-    are not stepped: their forces are read from passive_f, in unit order in the
-    muscle's sum, and a unit that leaves takes the passive run's state at this step
-    (gamma +0: a -0 the run may start with steps to the same numbers).
-    finish_tabled writes the others' state after the run's last step.  The results
-    are muscles_step_trial's bit for bit; the cost falls with the units not
-    recruited (about 60 % of them in the default flexion's learning)."""
+    na on all have RTE above every E so far and are not stepped: their forces are
+    read from passive_f, in unit order in the muscle's sum, and a unit that leaves
+    takes the passive run's state at this step (gamma +0: a -0 the run may start
+    with steps to the same numbers).  finish_tabled writes the others' state after
+    the run's last step.  With na = U (no unit taken along) it is
+    muscles_step_trial's rate-mode step.  The results are muscles_step_trial's bit
+    for bit (the muscles of a rate-mode step are independent of each other); the
+    cost falls with the units not recruited (about 60 % of them in the default
+    flexion's learning)."""
     rte, fmax, kse, mp = mus.rte, mus.fmax, mus.kse, mus.mp
-    gain, mfr, frmax = mp[P_GAIN], mp[P_MFR], mp[P_FRMAX]
-    pulse = mp[P_STIM] == STIM_PULSE
-    t_end = t + dt
     nu = rte.shape[1]
-    for m in range(rte.shape[0]):
-        em = e[ke, m]
-        na = nact[m]
-        while na < nu and smin[m, na] <= em:  # unit na leaves the passive run, in its state at this step
-            st.l[i, m, na] = passive_l[k, m, na]
-            st.g[i, m, na] = 0.0
-            na += 1
-        nact[m] = na
-        rate_units(na, em, rte, st, i, m, gain, mfr, frmax, t_end, pulse)
-        contract_units(na, dt, lmtc[kl, m], vmtc[kl, m], st, fmax, kse, i, m, mp)
-        total = 0.0
-        for u in range(na):
-            total += st.out_f[i, m, u]
-        for u in range(na, nu):
-            total += passive_f[k, m, u]
-        force[ke, m] = total
+    while na < nu and smin[m, na] <= em:  # unit na leaves the passive run, in its state at this step
+        st.l[i, m, na] = passive_l[k, m, na]
+        st.g[i, m, na] = 0.0
+        na += 1
+    rate_units(na, em, rte, st, i, m, mp[P_GAIN], mp[P_MFR], mp[P_FRMAX], t + dt, mp[P_STIM] == STIM_PULSE)
+    contract_units(na, dt, lm, vm, st, fmax, kse, i, m, mp)
+    total = 0.0
+    for u in range(na):
+        total += st.out_f[i, m, u]
+    for u in range(na, nu):
+        total += passive_f[k, m, u]
+    return total, na
+
+
+@ijit
+def tabled_damping(i, m, lm, mus, st, passive_l, k, na):
+    """Muscle m's force-velocity damping (N s/m) at the start of a tabled step
+    (muscles_step_tabled) at musculotendon length lm: run_muscles_along_damping's sum
+    over the units whose tendon is taut and which are not resting of q Fmax / (dv/df),
+    in unit order, the units from na on at the passive run's CE length and gamma 0
+    (their state)."""
+    mp = mus.mp
+    slack, qrest = mp[P_SLACK], mp[P_QREST]
+    b = 0.0
+    for u in range(mus.rte.shape[1]):
+        lce = st.l[i, m, u] if u < na else passive_l[k, m, u]
+        gam = st.g[i, m, u] if u < na else 0.0
+        lse = lm - lce - slack
+        q = active_state(gam, lce, mp)
+        if lse > 0.0 and q > qrest:  # a resting unit (q <= qrest) has no force, so no damping
+            fq = q * mus.fmax[m, u]
+            _, num, den = force_velocity(mus.kse[m, u] * lse * lse / fq, q, force_length(lce, mp), lce, mp)
+            b += fq * den / num
+    return b
 
 
 @jit
-def finish_tabled(i, mus, st, passive_l, passive_f, k_end, nact):
-    """The state of trial i's units still on the passive run (from nact[m] on) after a
-    tabled run whose last step read row k_end - 1 of the passive run: what
+def finish_tabled(i, m, mus, st, passive_l, passive_f, k_end, na):
+    """The state of muscle m's units of trial i still on the passive run (from na on)
+    after a tabled run whose last step read row k_end - 1 of the passive run: what
     muscles_step_trial would have left there (gamma 0, so the active state is that
     of gamma 0 at the last step's CE length)."""
     mp = mus.mp
     pulse = mp[P_STIM] == STIM_PULSE
-    for m in range(mus.rte.shape[0]):
-        for u in range(nact[m], mus.rte.shape[1]):
-            st.out_q[i, m, u] = active_state(0.0, passive_l[k_end - 1, m, u], mp)
-            st.out_f[i, m, u] = passive_f[k_end - 1, m, u]
-            st.l[i, m, u] = passive_l[k_end, m, u]
-            st.g[i, m, u] = 0.0
-            st.n[i, m, u] = 0.0
-            st.tn[i, m, u] = np.inf
-            st.out_s[i, m, u] = 0
-            if pulse:
-                st.out_j[i, m, u] = 0.0
+    for u in range(na, mus.rte.shape[1]):
+        st.out_q[i, m, u] = active_state(0.0, passive_l[k_end - 1, m, u], mp)
+        st.out_f[i, m, u] = passive_f[k_end - 1, m, u]
+        st.l[i, m, u] = passive_l[k_end, m, u]
+        st.g[i, m, u] = 0.0
+        st.n[i, m, u] = 0.0
+        st.tn[i, m, u] = np.inf
+        st.out_s[i, m, u] = 0
+        if pulse:
+            st.out_j[i, m, u] = 0.0
 
 
 # a run of the internal model's batch (run_muscles_along_many) and its plan's passive
-# run (every excitation 0; internal_model._passive_tables): not read, read
-# (muscles_step_tabled), or this run is it and records it
-PASSIVE_NONE = 0
+# run (every excitation 0; internal_model._passive_tables): read (muscles_step_tabled)
+# or this run is it and records it
 PASSIVE_READ = 1
 PASSIVE_RECORD = 2
 
 
 @jit
-def _along_one(r, dt, e, lmtc, vmtc, e0, l0, nsteps, d0, pmode, p0, mus, st, force, damping, passive_l, passive_f,
-               smin):
-    """Run r of run_muscles_along_many: trial r of mus/st for nsteps steps, the
-    inputs from row e0 of e and row l0 of lmtc / vmtc, the forces to row e0 of force,
-    and (d0 >= 0) the damping to row d0 of damping.  Step k's arithmetic is that of
-    run_muscles_along (and, with damping, run_muscles_along_damping) at its step k.
-    Row p0 of passive_l / passive_f is the run's first step in its plan's passive
-    run: under pmode PASSIVE_RECORD this run is the passive run and writes them
-    (CE lengths and tendon forces at each step's start, the lengths also after the
-    last step); under PASSIVE_READ (without damping) the units that are in that
-    run's state at the first step and stay below their thresholds are taken along
-    it (muscles_step_tabled: the same numbers, fewer operations)."""
-    f = np.empty(e.shape[1])
-    mp = mus.mp
-    slack = mp[P_SLACK]
+def _along_one(r, m, dt, e, lmtc, vmtc, e0, l0, nsteps, d0, pmode, p0, mus, st, force, damping, passive_l,
+               passive_f, smin):
+    """Muscle m of run r of run_muscles_along_many: trial r of mus/st for nsteps
+    steps, the inputs from row e0 of e and row l0 of lmtc / vmtc, the forces to
+    column e0 of force[m], and (d0 >= 0) the damping to column d0 of damping[m].
+    Step k's arithmetic is that of run_muscles_along (and, with damping,
+    run_muscles_along_damping) at its step k: a rate-mode muscle's step reads
+    nothing of the other muscle's.  Row p0 of passive_l / passive_f is the run's
+    first step in its plan's passive run: under pmode PASSIVE_RECORD this run is
+    the passive run and writes them (CE lengths and tendon forces at each step's
+    start, the lengths also after the last step), stepping every unit; under
+    PASSIVE_READ the units that are in that run's state at the first step and stay
+    below their thresholds are taken along it (muscles_step_tabled: the same
+    numbers, fewer operations)."""
     nu = mus.rte.shape[1]
-    if pmode == PASSIVE_READ and d0 < 0 and nsteps > 0:
-        nact = np.empty(e.shape[1], np.int64)
-        for m in range(e.shape[1]):  # the units from nact[m] on are in the passive run's state
-            na = nu
-            while (na > 0 and st.l[r, m, na - 1] == passive_l[p0, m, na - 1] and st.g[r, m, na - 1] == 0.0
-                   and st.out_j[r, m, na - 1] == 0.0):
-                na -= 1
-            nact[m] = na
-        for k in range(nsteps):
-            muscles_step_tabled(r, k * dt, dt, e, e0 + k, lmtc, vmtc, l0 + k, mus, st, force, passive_l,
-                                passive_f, p0 + k, nact, smin)
-        finish_tabled(r, mus, st, passive_l, passive_f, p0 + nsteps, nact)
-        return
     record = pmode == PASSIVE_RECORD
+    na = nu
+    if not record and nsteps > 0:  # the units from na on are in the passive run's state
+        while (na > 0 and st.l[r, m, na - 1] == passive_l[p0, m, na - 1] and st.g[r, m, na - 1] == 0.0
+               and st.out_j[r, m, na - 1] == 0.0):
+            na -= 1
     for k in range(nsteps):
+        lm = lmtc[l0 + k, m]
         if d0 >= 0:
-            for m in range(e.shape[1]):
-                lm = lmtc[l0 + k, m]
-                b = 0.0
-                for u in range(mus.rte.shape[1]):
-                    lce = st.l[r, m, u]
-                    lse = lm - lce - slack
-                    if lse > 0.0:
-                        q = active_state(st.g[r, m, u], lce, mp)
-                        fq = q * mus.fmax[m, u]
-                        _, num, den = force_velocity(mus.kse[m, u] * lse * lse / fq, q, force_length(lce, mp), lce,
-                                                     mp)
-                        b += fq * den / num
-                damping[d0 + k, m] = b
+            damping[m, d0 + k] = tabled_damping(r, m, lm, mus, st, passive_l, p0 + k, na)
         if record:
-            for m in range(e.shape[1]):
-                for u in range(nu):
-                    passive_l[p0 + k, m, u] = st.l[r, m, u]
-        muscles_step_trial(r, k * dt, dt, e[e0 + k], lmtc[l0 + k], vmtc[l0 + k], mus, st, f)
-        for m in range(e.shape[1]):
-            force[e0 + k, m] = f[m]
-            if record:
-                for u in range(nu):
-                    passive_f[p0 + k, m, u] = st.out_f[r, m, u]
-    if record:
-        for m in range(e.shape[1]):
             for u in range(nu):
-                passive_l[p0 + nsteps, m, u] = st.l[r, m, u]
+                passive_l[p0 + k, m, u] = st.l[r, m, u]
+        force[m, e0 + k], na = muscles_step_tabled(r, m, k * dt, dt, e[e0 + k, m], lm, vmtc[l0 + k, m], mus, st,
+                                                   passive_l, passive_f, p0 + k, na, smin)
+        if record:
+            for u in range(nu):
+                passive_f[p0 + k, m, u] = st.out_f[r, m, u]
+    if record:
+        for u in range(nu):
+            passive_l[p0 + nsteps, m, u] = st.l[r, m, u]
+    elif nsteps > 0:
+        finish_tabled(r, m, mus, st, passive_l, passive_f, p0 + nsteps, na)
 
 
 @jit
-def _along_block(q0, q1, order, dt, e, lmtc, vmtc, runs, mus, st, force, damping, passive_l, passive_f, smin):
-    """Runs order[q0:q1] of run_muscles_along_many, one after another (one GIL-free call)."""
+def _along_block(q0, q1, parts, dt, e, lmtc, vmtc, runs, mus, st, force, damping, passive_l, passive_f, smin):
+    """Parts parts[q0:q1] (run, muscle) of run_muscles_along_many, one after another (one GIL-free call)."""
     for q in range(q0, q1):
-        r = order[q]
-        _along_one(r, dt, e, lmtc, vmtc, runs[r, 0], runs[r, 1], runs[r, 2], runs[r, 3], runs[r, 4], runs[r, 5],
+        r, m = parts[q, 0], parts[q, 1]
+        _along_one(r, m, dt, e, lmtc, vmtc, runs[r, 0], runs[r, 1], runs[r, 2], runs[r, 3], runs[r, 4], runs[r, 5],
                    mus, st, force, damping, passive_l, passive_f, smin)
 
 
 def run_muscles_along_many(dt, e, lmtc, vmtc, runs, mus, st, force, damping, passive_l, passive_f, smin):
     """Many runs of the controller's internal model (run_muscles_along) in one call:
     run r is trial r of mus / st (the state, updated in place), its row runs[r] =
-    (first row of its excitations e and forces force, first row of its lmtc / vmtc,
-    its number of steps, first row of its damping in damping or -1 for none, its
-    PASSIVE_* mode, the row of its first step in passive_l / passive_f).
+    (first row of its excitations e (rows, M), first row of its lmtc / vmtc (rows,
+    M), its number of steps, first column of its damping in damping (M, cols) or -1
+    for none, its PASSIVE_* mode, the row of its first step in passive_l /
+    passive_f); its forces go to force (M, rows) from column runs[r, 0].
     passive_l, passive_f (rows, M, U): the plans' passive runs' CE lengths and
     tendon forces (internal_model._passive_tables); smin (M, U): each muscle's
-    suffix minima of its thresholds (_along_one).  The runs are independent: each
-    is one block of run_blocks, the longest first, to whichever thread is free, so
-    each run's arithmetic is the one it has alone and only the scheduling differs
-    (feedforward's batch learning).  Threads calling a compiled loop rather than a
-    parallel (prange) kernel: numba's parallel lowering took 7 s of a cold compile."""
+    suffix minima of its thresholds (_along_one).  The runs are independent, and so
+    are a rate-mode run's muscles: each (run, muscle) is one block of run_blocks, the
+    first muscle's parts before the second's (so a run's two halves seldom run at
+    once), each muscle's the longest first, to whichever thread is free; each run's
+    arithmetic is the one it has alone and only the scheduling differs (feedforward's
+    batch learning), and the outputs are per muscle (force[m], damping[m]) so that two
+    threads never write one cache line step after step.  Threads calling a compiled
+    loop rather than a parallel (prange) kernel: numba's parallel lowering took 7 s
+    of a cold compile."""
     order = np.argsort(-runs[:, 2], kind="stable").astype(np.int64)
-    n = order.shape[0]
-    run_blocks(lambda q0, q1: _along_block(q0, q1, order, dt, e, lmtc, vmtc, runs, mus, st, force, damping,
+    M = e.shape[1]
+    parts = np.stack([np.tile(order, M), np.repeat(np.arange(M, dtype=np.int64), order.shape[0])], axis=1)
+    n = parts.shape[0]
+    run_blocks(lambda q0, q1: _along_block(q0, q1, parts, dt, e, lmtc, vmtc, runs, mus, st, force, damping,
                                            passive_l, passive_f, smin), n, per_thread=max(1, n))

@@ -538,13 +538,14 @@ def run_muscles_along(dt, e, lmtc, vmtc, mus, st, force):
 def run_muscles_along_damping(dt, e, lmtc, vmtc, mus, st, force, damping):
     """run_muscles_along, also writing each muscle's force-velocity damping (N s/m)
     at each step's start into damping (nsteps, M): the sum over the units whose
-    tendon is taut of q Fmax / (dv/df) (force_velocity's slope), the force a unit
+    tendon is taut and which are not resting (q > qrest: a resting unit has no force,
+    docs/model.md#resting-active-state) of q Fmax / (dv/df) (force_velocity's slope), the force a unit
     gains per m/s of lengthening at its state.  In the steady state the CE moves
     with l_mtc, so this is -dF/dv_mtc of the muscle at fixed excitation; r^2 times
     it is the muscle's share of the joint's damping (movement.cocontraction_schedule)."""
     f = np.empty(e.shape[1])
     mp = mus.mp
-    slack = mp[P_SLACK]
+    slack, qrest = mp[P_SLACK], mp[P_QREST]
     for k in range(e.shape[0]):
         for m in range(e.shape[1]):
             lm = lmtc[k, m]
@@ -552,8 +553,8 @@ def run_muscles_along_damping(dt, e, lmtc, vmtc, mus, st, force, damping):
             for u in range(mus.rte.shape[1]):
                 lce = st.l[0, m, u]
                 lse = lm - lce - slack
-                if lse > 0.0:
-                    q = active_state(st.g[0, m, u], lce, mp)
+                q = active_state(st.g[0, m, u], lce, mp)
+                if lse > 0.0 and q > qrest:  # a resting unit (q <= qrest) has no force, so no damping
                     fq = q * mus.fmax[m, u]
                     _, num, den = force_velocity(mus.kse[m, u] * lse * lse / fq, q, force_length(lce, mp), lce, mp)
                     b += fq * den / num

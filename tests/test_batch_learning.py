@@ -62,8 +62,8 @@ def calls(monkeypatch):
         if np.all(runs[:, 4] == K.PASSIVE_RECORD):
             seen.passive.append(lens)
         else:
-            # every run without damping follows its plan's passive run where it can
-            assert np.all((runs[:, 4] == K.PASSIVE_READ) == (runs[:, 3] < 0))
+            # every run follows its plan's passive run where it can, the damping runs too
+            assert np.all(runs[:, 4] == K.PASSIVE_READ)
             seen.append((runs.shape[0], lens))
         return real(dt, e, lmtc, vmtc, runs, *rest)
 
@@ -182,7 +182,9 @@ def test_runs_along_the_passive_run_equal_the_full_kernel(overrides):
     bit for bit (both stimulation modes, and resting units at q = 0, where gamma's
     sign of zero could show), for fresh runs whose excitation recruits units as it rises, falls
     and rises again, for a run continued from another's state (a unit recruited and
-    then derecruited is no longer on the passive run), and for each muscle alone."""
+    then derecruited is no longer on the passive run), for a run that also sums its
+    muscles' damping, and for each muscle alone (the batch runs a run's two muscles as
+    two parts)."""
     from neuroelbow import internal_model as im
 
     params = ModelParams.from_dict(overrides)
@@ -197,6 +199,13 @@ def test_runs_along_the_passive_run_equal_the_full_kernel(overrides):
     a = [im.ModelRun(model, E) for E in (ramp, hold, ramp[::-1].copy())]
     fs, fb = seq.run(a), bat.run(a)
     assert all(np.array_equal(x, y) for x, y in zip(fs, fb))
+    # a damping run: its units' force-velocity damping, the units still on the passive
+    # run read at its lengths (kernels.tabled_damping), against run_muscles_along_damping
+    d = [im.ModelRun(model, ramp, damping=True)]
+    (ds,), (db,) = seq.run(d), bat.run(d)
+    assert np.array_equal(ds[0], db[0]) and np.array_equal(ds[1], db[1])
+    assert np.all(np.isfinite(db[1]))  # a resting unit (q = 0: no force) adds no damping
+    assert np.array_equal(db[0], fb[0])
     # continued from a state, from step 500 of the plan: the first run's own state
     # at its step 500, in both (each advances its copy in place)
     k0 = 500

@@ -196,10 +196,11 @@ def test_passive_set_flexion_at_2_deg_s_finishes_and_tracks():
     settles in the final hold, where without the plan's spring compensation the 1 N m
     spring at 120 deg would leave it ~10 deg short against kp = 6.  The final error
     is noisy (the ISI noise through the lightly damped loop): 8 trials of seed 0 gave
-    |errors| of 0.4-2.3 deg (mean 1.1, SD 0.7) with the warm-started co-contraction
-    levels and 0.2-3.2 deg (mean 1.2, SD 1.0) with the levels learned from the static
-    inverse (signed SD 0.8 and 1.3 deg); so each trial within 4 deg (3 SD, well short of the 10 deg
-    miss) and their mean within 2 deg.  The trials' mean speed is within 20 % of the
+    |errors| of 0.2-1.0 deg (signed SD 0.5 deg) with the co-contraction schedule
+    working (CHANGELOG: until it was fixed it kept one level here), and 0.4-2.3 and
+    0.2-3.2 deg (signed SD 0.8 and 1.3 deg) with the broken schedule's plans; so each
+    trial within 4 deg (3 SD of the widest, well short of the 10 deg miss) and their
+    mean within 2 deg.  The trials' mean speed is within 20 % of the
     target.  Not asserted: a low CV.  The
     joint's damping without the brake is ~0.35 N m s/rad (docs/model.md#damping-decomposition), and
     the speed fluctuates by several deg/s at the loop's 1.6 Hz mode (docs/model.md#passive-set-measured)."""
