@@ -208,7 +208,6 @@ def learn_levels(params, plant, theta, w, f_needs, runs, *, lead_s=FF_LEAD_S, ga
     lm = model.lm
     e_targets = [static_excitation(f, lm, table, grid) for f in f_needs]
     Es = [np.array(e, float) for e in (e_targets if starts is None else starts)]
-    e_all = np.concatenate(e_targets, axis=1)
     d = max(1, int(round(lead_s / dt)))
     sos, zi = q_filter(cutoff_hz, dt)
     Fs, also = None, list(also)
@@ -219,13 +218,13 @@ def learn_levels(params, plant, theta, w, f_needs, runs, *, lead_s=FF_LEAD_S, ga
             Fs, also_out = Fs[:len(Es)], Fs[len(Es):]
         if it == iterations:
             break
-        # every level's excitation error side by side, (n, 2 x levels): one static
-        # inverse and one zero-phase pass for all (both work column by column)
-        F = np.concatenate(Fs, axis=1)
-        dE = zero_phase(sos, zi, e_all - static_excitation(F, np.tile(lm, len(Es)), table, grid))
-        for j, E in enumerate(Es):
-            E[:-d] += gain * dE[d:, 2 * j:2 * j + 2]
-            E[-d:] += gain * dE[-1:, 2 * j:2 * j + 2]
+        # level by level: all levels side by side, as one (n, 2 x levels) array, held six
+        # such temporaries at once (measured: +0.6 kB per plan step, beyond the learning's
+        # counted peak, FF_LEARN_BYTES_PER_STEP_LEVEL) to save a few ms of Python per round
+        for E, e_target, F in zip(Es, e_targets, Fs):
+            dE = zero_phase(sos, zi, e_target - static_excitation(F, lm, table, grid))
+            E[:-d] += gain * dE[d:]
+            E[-d:] += gain * dE[-1:]
             np.clip(E, 0.0, 100.0, out=E)
     if also and not also_out:  # no round was made
         also_out = runs.run(also)
