@@ -190,12 +190,13 @@ class Learned(NamedTuple):
 
 def learn_levels(params, plant, theta, w, f_needs, runs, *, lead_s=FF_LEAD_S, gain=FF_GAIN,
                  cutoff_hz=FF_CUTOFF_HZ, iterations=FF_ITERATIONS, dt=None, residual=True, model=None,
-                 starts=None, also=()) -> Learned:
+                 targets=None, starts=None, also=()) -> Learned:
     """feedforward_excitation's learning of each of f_needs (its levels) side by side:
     every iteration runs all of them through runs (one compiled call in a batch).
     Without residual, the last run (of the final E, for the residual alone) is not
     made and the forces and residuals are None.  model: the InternalModel of this
-    plan at dt, when the caller has one (so its passive run is made once).  starts:
+    plan at dt, when the caller has one (so its passive run is made once).  targets:
+    the static inverse of f_needs (static_excitation), when the caller has it.  starts:
     each level's first excitations (nsteps, 2), instead of the static inverse of its
     forces (the co-contraction schedule's warm start, _schedule).  also: ModelRuns
     that do not depend on this learning, handed in with its first round (the same
@@ -206,12 +207,11 @@ def learn_levels(params, plant, theta, w, f_needs, runs, *, lead_s=FF_LEAD_S, ga
         model = InternalModel(params, plant, theta, w, dt)
     table, grid, _ = inverse_table(model.params, plant)
     lm = model.lm
-    e_targets = [static_excitation(f, lm, table, grid) for f in f_needs]
+    e_targets = [static_excitation(f, lm, table, grid) for f in f_needs] if targets is None else targets
     Es = [np.array(e, float) for e in (e_targets if starts is None else starts)]
     d = max(1, int(round(lead_s / dt)))
     sos, zi = q_filter(cutoff_hz, dt)
-    Fs, also = None, list(also)
-    also_out = [] if also else None
+    Fs, also, also_out = None, list(also), []
     for it in range(iterations + 1 if residual else iterations):
         Fs = runs.run([ModelRun(model, E) for E in Es] + (also if it == 0 else []))
         if it == 0 and also:
@@ -229,9 +229,9 @@ def learn_levels(params, plant, theta, w, f_needs, runs, *, lead_s=FF_LEAD_S, ga
     if also and not also_out:  # no round was made
         also_out = runs.run(also)
     if not residual:
-        return Learned(Es, None, None, also_out or [])
+        return Learned(Es, None, None, also_out)
     errs = [float(np.abs(zero_phase(sos, zi, f - F)).max()) for f, F in zip(f_needs, Fs)]
-    return Learned(Es, Fs, errs, also_out or [])
+    return Learned(Es, Fs, errs, also_out)
 
 
 # The co-contraction schedule (cocontraction_schedule; docs/model.md#cocontraction-schedule).  The
@@ -324,10 +324,10 @@ def _schedule(params, plant, theta, w, tau, ccs, factors, dt, b_ext, model, runs
     # from it (FF_CC_LEVEL_ITERATIONS), side by side: each iteration's runs of every
     # level in one call (runs)
     f_needs = [muscle_forces(plant, tau, fac * ccs) for fac in factors]
-    e_nom = learn_levels(params, plant, theta, w, [f_needs[nominal]], runs, dt=dt, residual=False,
-                         model=model).levels[0]
     table, grid, _ = inverse_table(model.params, plant)
     static = [static_excitation(f, model.lm, table, grid) for f in f_needs]
+    e_nom = learn_levels(params, plant, theta, w, [f_needs[nominal]], runs, dt=dt, residual=False,
+                         model=model, targets=[static[nominal]]).levels[0]
     others = [j for j in range(FF_CC_LEVELS) if j != nominal]
     # the joint's damping along the plan (N m s/rad): the muscles' force-velocity
     # damping at the nominal level (the internal model's state) plus b_ext; a torque
@@ -335,7 +335,7 @@ def _schedule(params, plant, theta, w, tau, ccs, factors, dt, b_ext, model, runs
     # the integral of e / B, not of e (B is ~5 at rest and ~2 at 5 deg/s).  Its run
     # reads the nominal level alone, so it goes with the other levels' first round
     learned = learn_levels(params, plant, theta, w, [f_needs[j] for j in others], runs, dt=dt, residual=False,
-                           model=model, iterations=FF_CC_LEVEL_ITERATIONS,
+                           model=model, iterations=FF_CC_LEVEL_ITERATIONS, targets=[static[j] for j in others],
                            starts=[np.clip(e_nom + (static[j] - static[nominal]), 0.0, 100.0) for j in others],
                            also=[ModelRun(model, e_nom, damping=True)])
     levels = learned.levels[:nominal] + [e_nom] + learned.levels[nominal:]

@@ -75,7 +75,7 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 SOURCES_SHA256 = {
     "jit.py": "6584176715db78b76536794da26443195b1b8be99dce09e8f4d23b6af7af31cc",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
-    "muscle_kernels.py": "8d1fae565491b878cb420c0fec8c87f7378c4db520e91073e3e14246f2707877",
+    "muscle_kernels.py": "4a3e8ab4707a128ddfadee1fbef39ab7b422d8f010b4b1e100fd5580fd674c97",
     "control_kernels.py": "7f84176563f31f1239b8b08a66426b68ebda4c81d905ee969022cdb02fa456eb",
 }
 
@@ -466,28 +466,6 @@ def muscles_step_tabled(i, m, t, dt, em, lm, vm, mus, st, passive_l, passive_f, 
     for u in range(na, nu):
         total += passive_f[k, m, u]
     return total, na
-
-
-@ijit
-def tabled_damping(i, m, lm, mus, st, passive_l, k, na):
-    """Muscle m's force-velocity damping (N s/m) at the start of a tabled step
-    (muscles_step_tabled) at musculotendon length lm: run_muscles_along_damping's sum
-    over the units whose tendon is taut and which are not resting of q Fmax / (dv/df),
-    in unit order, the units from na on at the passive run's CE length and gamma 0
-    (their state)."""
-    mp = mus.mp
-    slack, qrest = mp[P_SLACK], mp[P_QREST]
-    b = 0.0
-    for u in range(mus.rte.shape[1]):
-        lce = st.l[i, m, u] if u < na else passive_l[k, m, u]
-        gam = st.g[i, m, u] if u < na else 0.0
-        lse = lm - lce - slack
-        q = active_state(gam, lce, mp)
-        if lse > 0.0 and q > qrest:  # a resting unit (q <= qrest) has no force, so no damping
-            fq = q * mus.fmax[m, u]
-            _, num, den = force_velocity(mus.kse[m, u] * lse * lse / fq, q, force_length(lce, mp), lce, mp)
-            b += fq * den / num
-    return b
 
 
 @jit

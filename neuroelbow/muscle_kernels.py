@@ -534,31 +534,43 @@ def run_muscles_along(dt, e, lmtc, vmtc, mus, st, force):
 
 
 
+@ijit
+def tabled_damping(i, m, lm, mus, st, passive_l, k, na):
+    """Muscle m's force-velocity damping (N s/m) at musculotendon length lm, at the
+    start of a step of trial i: the sum over its units whose tendon is taut and which
+    are not resting (q > qrest: a resting unit has no force,
+    docs/model.md#resting-active-state) of q Fmax / (dv/df) (force_velocity's slope),
+    the force a unit gains per m/s of lengthening at its state, in unit order.  The
+    units from na on are on the plan's passive run (kernels.muscles_step_tabled): at its
+    CE length passive_l[k] and gamma 0; with na = U (run_muscles_along_damping) every
+    unit's state is read and passive_l is not."""
+    mp = mus.mp
+    slack, qrest = mp[P_SLACK], mp[P_QREST]
+    b = 0.0
+    for u in range(mus.rte.shape[1]):
+        lce = st.l[i, m, u] if u < na else passive_l[k, m, u]
+        gam = st.g[i, m, u] if u < na else 0.0
+        lse = lm - lce - slack
+        q = active_state(gam, lce, mp)
+        if lse > 0.0 and q > qrest:  # a resting unit (q <= qrest) has no force, so no damping
+            fq = q * mus.fmax[m, u]
+            _, num, den = force_velocity(mus.kse[m, u] * lse * lse / fq, q, force_length(lce, mp), lce, mp)
+            b += fq * den / num
+    return b
+
+
 @jit
 def run_muscles_along_damping(dt, e, lmtc, vmtc, mus, st, force, damping):
     """run_muscles_along, also writing each muscle's force-velocity damping (N s/m)
-    at each step's start into damping (nsteps, M): the sum over the units whose
-    tendon is taut and which are not resting (q > qrest: a resting unit has no force,
-    docs/model.md#resting-active-state) of q Fmax / (dv/df) (force_velocity's slope), the force a unit
-    gains per m/s of lengthening at its state.  In the steady state the CE moves
-    with l_mtc, so this is -dF/dv_mtc of the muscle at fixed excitation; r^2 times
-    it is the muscle's share of the joint's damping (movement.cocontraction_schedule)."""
+    at each step's start into damping (nsteps, M) (tabled_damping over every unit).
+    In the steady state the CE moves with l_mtc, so this is -dF/dv_mtc of the muscle
+    at fixed excitation; r^2 times it is the muscle's share of the joint's damping
+    (movement.cocontraction_schedule)."""
     f = np.empty(e.shape[1])
-    mp = mus.mp
-    slack, qrest = mp[P_SLACK], mp[P_QREST]
+    nu = mus.rte.shape[1]
     for k in range(e.shape[0]):
         for m in range(e.shape[1]):
-            lm = lmtc[k, m]
-            b = 0.0
-            for u in range(mus.rte.shape[1]):
-                lce = st.l[0, m, u]
-                lse = lm - lce - slack
-                q = active_state(st.g[0, m, u], lce, mp)
-                if lse > 0.0 and q > qrest:  # a resting unit (q <= qrest) has no force, so no damping
-                    fq = q * mus.fmax[m, u]
-                    _, num, den = force_velocity(mus.kse[m, u] * lse * lse / fq, q, force_length(lce, mp), lce, mp)
-                    b += fq * den / num
-            damping[k, m] = b
+            damping[k, m] = tabled_damping(0, m, lmtc[k, m], mus, st, st.l, 0, nu)  # na = U: st.l unread
         muscles_step_trial(np.int64(0), k * dt, dt, e[k], lmtc[k], vmtc[k], mus, st, f)
         for m in range(e.shape[1]):
             force[k, m] = f[m]
