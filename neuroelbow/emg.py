@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .checks import number
+from .jit import get_num_threads
 from .params import ModelParams, ParameterError
 from .pool import peak_forces
 
@@ -188,6 +189,25 @@ class EmgResult:
         return np.arange(self.detail.shape[1]) / self.fs_hz
 
 
+def _in_threads(fn, items: list) -> list:
+    """[fn(x) for x in items], on get_num_threads() Python threads: for calls that
+    spend their time in code that releases the GIL (NumPy's loops).  The first
+    exception raised is raised here, after every call ended."""
+    k = max(1, min(get_num_threads(), len(items)))
+    if k == 1:
+        return [fn(x) for x in items]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(k, thread_name_prefix="neuroelbow-emg") as pool:
+        futures = [pool.submit(fn, x) for x in items]
+    return [f.result() for f in futures]
+
+
+# trials folded together by EmgAccumulator.consume: a block's samples (2 muscles x 4,000
+# per 1,000-step chunk at 4 kHz, ~1 MB with its Welch segments) stay in a core's cache
+FOLD_BLOCK_TRIALS = 8
+
+
 class EmgAccumulator:
     """The EMG of a run, chunk by chunk: owns the kernel's buffers (outputs()) and,
     after each chunk (consume), folds the finished samples into the per-trial sums.
@@ -256,16 +276,25 @@ class EmgAccumulator:
             a, b = min(max(w0 - s0, 0), n), min(max(w1 - s0, 0), n)
             if b <= a:
                 continue
-            x = noisy[rows, :, a:b]
-            self.sumsq[rows] += np.einsum("tij,tij->ti", x, x)
-            self.sumabs[rows] += np.abs(clean[rows, :, a:b]).sum(axis=2)
-            self.sumrect[rows] += self.rect[rows, :, a:b].sum(axis=2)
-            self.count[rows] += b - a
-            self.groups[gi] = (rows, w0, w1, self._welch(rows, carry, x))
+            parts = [slice(j, j + FOLD_BLOCK_TRIALS) for j in range(0, rows.size, FOLD_BLOCK_TRIALS)]
+            carries = _in_threads(lambda p: self._fold(rows[p], noisy, clean, a, b, carry[p]), parts)
+            self.groups[gi] = (rows, w0, w1, np.concatenate(carries, axis=0))
         # the tail (MUAPs that run past the chunk) becomes the next chunk's start
         for buf in (self.emg, self.rect):
             buf[:, :, :self.tail] = buf[:, :, n:n + self.tail]
             buf[:, :, self.tail:] = 0.0
+
+    def _fold(self, rows, noisy, clean, a: int, b: int, carry: np.ndarray) -> np.ndarray:
+        """Samples a..b-1 of the chunk of trials rows into their sums and Welch
+        spectra; returns their new Welch carry.  Each trial's arithmetic is its own,
+        so folding the trials in blocks (on several threads: NumPy releases the GIL)
+        gives every trial the same numbers as all at once."""
+        x = noisy[rows, :, a:b]
+        self.sumsq[rows] += np.einsum("tij,tij->ti", x, x)
+        self.sumabs[rows] += np.abs(clean[rows, :, a:b]).sum(axis=2)
+        self.sumrect[rows] += self.rect[rows, :, a:b].sum(axis=2)
+        self.count[rows] += b - a
+        return self._welch(rows, carry, x)
 
     def _welch(self, rows, carry: np.ndarray, x: np.ndarray) -> np.ndarray:
         """Fold the whole Welch segments of carry + x (trials rows, (n, M, L)) into
