@@ -313,7 +313,7 @@ def run(params: ModelParams, plant: Plant, keys: np.ndarray, nsteps: int, *,
         K.simulate(k0, k1, plant.dt, plant_in, muscles, st, control, out)
         if acc is not None:
             acc.consume(k0, k1)
-        check_warnings(trials.datas, k0, k1, plant.dt, skip=err[:, K.E_CODE] != K.ERR_NONE)
+        check_warnings(trials.warnings, k0, k1, plant.dt, skip=err[:, K.E_CODE] != K.ERR_NONE)
         if progress is not None:
             progress(k1 / nsteps)
     bad = np.flatnonzero(err[:, K.E_CODE] != K.ERR_NONE)
@@ -345,17 +345,15 @@ def run(params: ModelParams, plant: Plant, keys: np.ndarray, nsteps: int, *,
     return RunResult(hist=hist, dt=plant.dt, detail=detail, keys=keys, emg=emg_res)
 
 
-def check_warnings(datas, k0: int, k1: int, dt: float, skip) -> None:
-    """Turn any MuJoCo warning a trial's MjData counted into a SimulationError naming
-    the trial and the chunk (MuJoCo only counts warnings; it does not stop).  Trials
-    the compiled loop already stopped (skip) report their own, earlier cause."""
-    for i, d in enumerate(datas):
-        if skip[i]:
+def check_warnings(warnings, k0: int, k1: int, dt: float, skip) -> None:
+    """Turn any MuJoCo warning a trial's mjData counted (warnings: each trial's
+    counters, Trials.warnings) into a SimulationError naming the trial and the chunk
+    (MuJoCo only counts warnings; it does not stop).  Trials the compiled loop
+    already stopped (skip) report their own, earlier cause."""
+    for i, w in enumerate(warnings):
+        if skip[i] or not w[:, 1].any():
             continue
-        for w in range(int(mujoco.mjtWarning.mjNWARNING)):
-            n = int(d.warning[w].number)
-            if n:
-                name = mujoco.mjtWarning(w).name
-                raise SimulationError(
-                    f"trial {i}: MuJoCo warned {name} ({n} time(s), info {int(d.warning[w].lastinfo)}) "
-                    f"between t = {k0 * dt:.3f} s and {k1 * dt:.3f} s; the run is not trustworthy")
+        j = int(np.flatnonzero(w[:, 1])[0])
+        raise SimulationError(
+            f"trial {i}: MuJoCo warned {mujoco.mjtWarning(j).name} ({int(w[j, 1])} time(s), info {int(w[j, 0])}) "
+            f"between t = {k0 * dt:.3f} s and {k1 * dt:.3f} s; the run is not trustworthy")

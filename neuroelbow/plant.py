@@ -257,34 +257,174 @@ class Plant:
                         dtype=np.int64)
 
     # --- trials ----------------------------------------------------------------------
-    def make_trials(self, n: int, *, isometric: bool, theta0_rad: float | None = None) -> "Trials":
-        datas = []
+    def make_trials(self, n: int, *, isometric: bool, theta0_rad: float | None = None,
+                    python: bool = False) -> "Trials":
+        """n trials at rest: the forearm at theta0_rad (isometric: the hold angle, the
+        hold constraint on), forward-computed.  Each trial is an mjData made by
+        MuJoCo's C API (mj_makeData: ~0.1 ms, against ~1 ms for a Python MjData, whose
+        wrapper the compiled loop does not use); python=True makes mujoco.MjData
+        objects instead (Trials.datas), for code that steps a trial from Python."""
         theta0 = math.radians(self.plant_params.hold_angle_deg) if isometric else theta0_rad
         if theta0 is None:
             raise ValueError("theta0_rad is needed for a moving trial")
-        for _ in range(n):
-            d = mujoco.MjData(self.model)
-            d.qpos[0] = theta0
-            d.eq_active[self.model.equality("hold").id] = 1 if isometric else 0
-            mujoco.mj_forward(self.model, d)
-            datas.append(d)
+        hold = self.model.equality("hold").id
         addrs = np.empty((n, K.NADDR), dtype=np.int64)
-        for i, d in enumerate(datas):
-            addrs[i, K.A_DATA] = d._address
-            addrs[i, K.A_QPOS] = d.qpos.ctypes.data
-            addrs[i, K.A_QVEL] = d.qvel.ctypes.data
-            addrs[i, K.A_CTRL] = d.ctrl.ctypes.data
-            addrs[i, K.A_QFRC_APPLIED] = d.qfrc_applied.ctypes.data
-            addrs[i, K.A_SENSOR] = d.sensordata.ctypes.data
-            addrs[i, K.A_QFRC_CONSTRAINT] = d.qfrc_constraint.ctypes.data
-        return Trials(datas=datas, addrs=addrs)
+        if python:
+            datas = []
+            for i in range(n):
+                d = mujoco.MjData(self.model)
+                d.qpos[0] = theta0
+                d.eq_active[hold] = 1 if isometric else 0
+                mujoco.mj_forward(self.model, d)
+                datas.append(d)
+                addrs[i, K.A_DATA] = d._address
+                for col, name in _ADDR_FIELDS.items():
+                    addrs[i, col] = getattr(d, name).ctypes.data
+            return Trials(datas=datas, addrs=addrs, warnings=[warning_counters(self.model, d._address)
+                                                              for d in datas])
+        api = _c_api()
+        layout = _data_layout(self.model)
+        m = self.model._address
+        owned = _OwnedData(api)
+        warnings = []
+        for i in range(n):
+            ptr = api.mj_makeData(m)
+            if not ptr:
+                raise MemoryError(f"MuJoCo could not allocate trial {i}'s mjData (mj_makeData)")
+            owned.ptrs.append(ptr)
+            words = (ctypes.c_uint64 * layout.nwords).from_address(ptr)
+            addrs[i, K.A_DATA] = ptr
+            for col, off in layout.pointers.items():
+                addrs[i, col] = words[off]
+            ctypes.c_double.from_address(int(addrs[i, K.A_QPOS])).value = theta0
+            ctypes.c_uint8.from_address(int(layout.eq_active(words)) + hold).value = 1 if isometric else 0
+            api.mj_forward(m, ptr)
+            warnings.append(warning_counters(self.model, ptr))
+        return Trials(datas=owned, addrs=addrs, warnings=warnings)
+
+
+# the address table's columns (kernels.A_*) and the mjData fields they point to
+_ADDR_FIELDS = {K.A_QPOS: "qpos", K.A_QVEL: "qvel", K.A_CTRL: "ctrl", K.A_QFRC_APPLIED: "qfrc_applied",
+                K.A_SENSOR: "sensordata", K.A_QFRC_CONSTRAINT: "qfrc_constraint"}
+_NWARNING = int(mujoco.mjtWarning.mjNWARNING)
+
+
+def warning_counters(model: mujoco.MjModel, address: int) -> np.ndarray:
+    """The warning counters of the mjData at address (a data of model; a mujoco.MjData's
+    is its _address): an (mjNWARNING, 2) int32 view, columns lastinfo and number."""
+    off = _data_layout(model).warning_offset
+    return np.ctypeslib.as_array((ctypes.c_int32 * (2 * _NWARNING)).from_address(address + off)).reshape(_NWARNING, 2)
+
+
+@functools.cache
+def _c_api():
+    """MuJoCo's mj_makeData, mj_forward and mj_deleteData from the library the mujoco
+    package loaded (as find_mj_step_address finds mj_step)."""
+    import mujoco._functions as mjf
+
+    lib = ctypes.CDLL(mjf.__file__)
+    lib.mj_makeData.restype = ctypes.c_void_p
+    lib.mj_makeData.argtypes = [ctypes.c_void_p]
+    lib.mj_forward.restype = None
+    lib.mj_forward.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+    lib.mj_deleteData.restype = None
+    lib.mj_deleteData.argtypes = [ctypes.c_void_p]
+    return lib
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where, in an mjData of one model, the loop's fields are: pointers {address
+    column: word index of the field's pointer}, eq_active's pointer's word, and the
+    byte offset of the inline warning counters; nwords: the words to read."""
+
+    pointers: dict
+    eq_word: int
+    warning_offset: int
+    nwords: int
+
+    def eq_active(self, words) -> int:
+        return words[self.eq_word]
+
+
+_LAYOUT: list = []  # the mjData layout, read once (the struct's, the same for every model)
+
+
+def _data_layout(model: mujoco.MjModel) -> _Layout:
+    """The layout of this MuJoCo's mjData struct (the same for every model), read once
+    off probe mujoco.MjData of model: each field's
+    pointer is the word of the struct that holds its array's address, the warning
+    counters are where the probe's marked counters are.  Fields are found by value
+    (no struct definition is assumed), and the answer is checked on a second probe,
+    so a MuJoCo whose mjData differs gives a clear error, not a wrong address."""
+    if _LAYOUT:
+        return _LAYOUT[0]
+    probes = [mujoco.MjData(model) for _ in range(2)]
+    want = {col: name for col, name in _ADDR_FIELDS.items()}
+    want["eq"] = "eq_active"
+    marks = [(0x4E450000 + 2 * w, 0x4E450001 + 2 * w) for w in range(_NWARNING)]
+    for w, (a, b) in enumerate(marks):
+        probes[0].warning[w].lastinfo, probes[0].warning[w].number = a, b
+    found, warn = {}, None
+    targets = {getattr(probes[0], name).ctypes.data: key for key, name in want.items()}
+    limit = 1 << 21  # bytes: far beyond any mjData struct; the search ends when all are found
+    off, page = 0, 512
+    while (len(found) < len(want) or warn is None) and off * 8 < limit:
+        words = np.ctypeslib.as_array((ctypes.c_uint64 * page).from_address(probes[0]._address + 8 * off))
+        for j in np.flatnonzero(np.isin(words, list(targets))):
+            found.setdefault(targets[int(words[j])], off + int(j))
+        if warn is None:
+            ints = words.view(np.int32)
+            hit = np.flatnonzero(ints == marks[0][0])
+            for h in hit:
+                seq = ints[h:h + 2 * _NWARNING]
+                if seq.size == 2 * _NWARNING and all(seq[2 * w] == a and seq[2 * w + 1] == b
+                                                     for w, (a, b) in enumerate(marks)):
+                    warn = 8 * off + 4 * int(h)
+                    break
+        off += page
+    for w in range(_NWARNING):
+        probes[0].warning[w].lastinfo = probes[0].warning[w].number = 0
+    if probes[0].eq_active.itemsize != 1 or any(getattr(probes[0], n).dtype != np.float64 for n in _ADDR_FIELDS.values()):
+        found.clear()  # the loop writes eq_active as one byte and reads the fields as doubles
+    if len(found) < len(want) or warn is None:
+        raise RuntimeError("this MuJoCo's mjData layout was not recognised (fields "
+                           f"{sorted(set(want.values()) - {want[k] for k in found})} not found)")
+    nwords = max(found.values()) + 1
+    check = (ctypes.c_uint64 * nwords).from_address(probes[1]._address)
+    for key, name in want.items():
+        if check[found[key]] != getattr(probes[1], name).ctypes.data:
+            raise RuntimeError(f"this MuJoCo's mjData layout was not recognised ({name} moves between datas)")
+    eq = found.pop("eq")
+    _LAYOUT.append(_Layout(pointers=found, eq_word=eq, warning_offset=warn, nwords=nwords))
+    return _LAYOUT[0]
+
+
+class _OwnedData:
+    """The mjData a Trials made with mj_makeData (ptrs: their addresses), deleted
+    with it (mj_deleteData)."""
+
+    def __init__(self, api):
+        self._api = api
+        self.ptrs: list[int] = []
+
+    def __len__(self) -> int:
+        return len(self.ptrs)
+
+    def __del__(self):
+        ptrs, self.ptrs = self.ptrs, []
+        for p in ptrs:
+            self._api.mj_deleteData(p)
 
 
 @dataclass
 class Trials:
-    """One MjData per trial (kept alive here) and the address table the loop uses."""
+    """The trials' mjData (kept alive here: mjData pointers that are deleted with it,
+    or mujoco.MjData objects), the address table the loop uses, and each trial's
+    warning counters ((mjNWARNING, 2) int32 views, columns lastinfo and number)."""
 
     datas: list
     addrs: np.ndarray
+    warnings: list
 
 

@@ -218,7 +218,7 @@ def run_isometric_straightforward(params: ModelParams, plant, keys, excitation, 
     theta_ref = math.radians(params.plant.theta_ref_deg)
     lref = params.muscle.l_mtc_ref_m
     out = np.zeros((T, nsteps))
-    trials = plant.make_trials(T, isometric=True)
+    trials = plant.make_trials(T, isometric=True, python=True)
     for i in range(T):
         twin = Twin(params, rte, fmax, kse, keys[i])
         d = trials.datas[i]

@@ -120,6 +120,9 @@ NOT_DERIVED = {
     ("record.py", "_rerun"), ("viewer.py", "_rerun"),  # rerun, imported on first use
     ("fields.py", "FIELD_KINDS"),  # the registry of field kinds, filled by @register at import
     ("controllers.py", "CONTROLLER_KINDS"),  # the registry of controller kinds, likewise
+    # this process's MuJoCo library: its C functions and its mjData struct's layout, the
+    # same for every model
+    ("plant.py", "_c_api"), ("plant.py", "_LAYOUT"),
 }
 
 

@@ -1,5 +1,6 @@
 """The MJCF and the MuJoCo coupling."""
 
+import ctypes
 import math
 
 import mujoco
@@ -7,6 +8,7 @@ import numpy as np
 import pytest
 
 from neuroelbow import engine
+from neuroelbow import kernels as K
 from neuroelbow.plant import NAMES, MJCFError, Plant, default_mjcf_path
 
 from conftest import keys_for
@@ -72,3 +74,34 @@ def test_bad_mjcf_is_rejected(tmp_path):
     renamed.write_text(text)
     with pytest.raises(MJCFError, match="actuator named 'flexor'"):
         Plant.load(path=renamed)
+
+
+def test_trials_made_by_the_c_api_are_those_mujoco_mjdata_would_be(plant):
+    """make_trials' mjData (mj_makeData, fields found by value in the struct) against
+    mujoco.MjData (python=True): the address table points at the same fields with the
+    same values, isometric or moving, and both step alike under the same controls."""
+    sizes = {K.A_QPOS: plant.model.nq, K.A_QVEL: plant.model.nv, K.A_CTRL: plant.model.nu,
+             K.A_QFRC_APPLIED: plant.model.nv, K.A_SENSOR: plant.model.nsensordata,
+             K.A_QFRC_CONSTRAINT: plant.model.nv}
+
+    def fields(trials, i):
+        return {c: np.ctypeslib.as_array((ctypes.c_double * n).from_address(int(trials.addrs[i, c]))).copy()
+                for c, n in sizes.items()}
+
+    step = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)(plant.mj_step_address)
+    for kw in ({"isometric": True}, {"isometric": False, "theta0_rad": 1.0}):
+        c, py = plant.make_trials(2, **kw), plant.make_trials(2, python=True, **kw)
+        assert len(c.datas) == 2 and c.warnings[0].shape == (int(mujoco.mjtWarning.mjNWARNING), 2)
+        for i in range(2):
+            before = fields(c, i)
+            assert all(np.array_equal(a, b) for a, b in zip(before.values(), fields(py, i).values()))
+            for trials in (c, py):
+                ctrl = np.ctypeslib.as_array((ctypes.c_double * 2).from_address(int(trials.addrs[i, K.A_CTRL])))
+                ctrl[:] = (150.0, 20.0)
+                for _ in range(50):
+                    step(plant.model._address, int(trials.addrs[i, K.A_DATA]))
+            after = fields(c, i), fields(py, i)
+            assert all(np.array_equal(a, b) for a, b in zip(after[0].values(), after[1].values()))
+            moved = abs(after[0][K.A_QPOS][0] - before[K.A_QPOS][0])
+            assert (moved < 1e-3) == kw["isometric"], moved  # the hold constraint is on exactly when isometric
+            assert not c.warnings[i][:, 1].any()

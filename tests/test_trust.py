@@ -27,7 +27,7 @@ from neuroelbow import kernels as K
 from neuroelbow import reference
 from neuroelbow.io import OutputError, Terminated, check_output, write_json_atomic
 from neuroelbow.params import PlantParams
-from neuroelbow.plant import Plant, default_mjcf_path, find_mj_step_address
+from neuroelbow.plant import Plant, default_mjcf_path, find_mj_step_address, warning_counters
 
 QUICK_ISO = dict(trials=2, duration_s=0.3, discard_s=0.1, seed=0)
 
@@ -325,9 +325,10 @@ def test_mujoco_reset_on_bad_acceleration_is_an_error(tmp_path):
 def test_any_mujoco_warning_stops_the_run(model):
     d, d2 = mujoco.MjData(model.plant.model), mujoco.MjData(model.plant.model)
     d2.warning[int(mujoco.mjtWarning.mjWARN_BADCTRL)].number = 1
+    counters = [warning_counters(model.plant.model, x._address) for x in (d, d2)]  # read as the loop's trials are
     with pytest.raises(engine.SimulationError, match="trial 1: MuJoCo warned mjWARN_BADCTRL"):
-        engine.check_warnings([d, d2], 0, 1000, 0.001, skip=np.zeros(2, bool))
-    engine.check_warnings([d, d2], 0, 1000, 0.001, skip=np.array([False, True]))  # stopped trials: own cause
+        engine.check_warnings(counters, 0, 1000, 0.001, skip=np.zeros(2, bool))
+    engine.check_warnings(counters, 0, 1000, 0.001, skip=np.array([False, True]))  # stopped trials: own cause
 
 
 # --- 19: mj_step's address ------------------------------------------------------------------------

@@ -173,7 +173,7 @@ def _controller_twin(params, plant, mv, keys, nsteps, delay_error=0):
     lm0 = np.array([lref - r_f * (th0 - th_ref), lref + r_e * (th0 - th_ref)])
     st, (rte, fmax, kse), _ = engine.build_state(params, keys, np.broadcast_to(mv.e_init, (T, 2)),
                                                  np.broadcast_to(lm0, (T, 2)))
-    trials = plant.make_trials(T, isometric=False, theta0_rad=th0)
+    trials = plant.make_trials(T, isometric=False, theta0_rad=th0, python=True)
     cin = mv.control
     plan = cin.plan
     f_cc = ctl.cocontraction_pct_mvc / 100.0 * movement.inverse_table(params, plant).mvc_force_n
