@@ -222,11 +222,14 @@ class HeldSignals:
     elsewhere a no-op): a second Ctrl-C or SIGTERM cannot cut a cluster's start or stop
     short (which leaves worker processes, semaphores and "Exception ignored in atexit"
     tracebacks behind) nor the write of study.json's final status.  got: the signals
-    that came meanwhile."""
+    that came meanwhile.  Held within another hold (a cluster closed while a study and
+    its sweep hold them), release() also hands what came to the outer one: a signal
+    that lands in the inner hold is not lost to the holder that acts on it."""
 
     def __init__(self):
         self.got: list[int] = []
         self._previous: dict | None = None
+        self._from = 0  # got's first signal of the current hold
 
     def _note(self, signum, frame):
         self.got.append(signum)
@@ -234,6 +237,7 @@ class HeldSignals:
     def hold(self) -> "HeldSignals":
         if self._previous is None and threading.current_thread() is threading.main_thread():
             self._previous = {}
+            self._from = len(self.got)
             for s in (signal.SIGINT, signal.SIGTERM):
                 self._previous[s] = signal.signal(s, self._note)
         return self
@@ -242,6 +246,10 @@ class HeldSignals:
         previous, self._previous = self._previous, None
         for s, h in (previous or {}).items():
             signal.signal(s, h if h is not None else signal.SIG_DFL)
+        for s in self.got[self._from:] if previous else ():
+            outer = previous.get(s)
+            if isinstance(getattr(outer, "__self__", None), HeldSignals) and outer.__func__ is HeldSignals._note:
+                outer(s, None)
 
 
 @contextlib.contextmanager

@@ -99,6 +99,30 @@ SWEEP6 = ["sweep", "--speeds", "5,10", "--resistances", "0,0.5,1", "--amplitude"
           "--trials", "2"]
 
 
+def test_a_signal_held_by_an_inner_hold_reaches_the_outer_one():
+    """The test below failed about one run in six: the study closed its (absent)
+    cluster under a hold of its own (cluster.close) inside the study's and the sweep's,
+    and a SIGTERM that landed there was noted by that inner hold and dropped (exit 0,
+    nothing said).  An inner hold hands what came to the holder around it; one that is
+    not inside another still keeps what came to itself."""
+    from neuroelbow.cluster import HeldSignals, signals_held
+
+    outer = HeldSignals().hold()
+    try:
+        with signals_held() as got:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.01)  # the handler runs at the next bytecode of the main thread
+        assert got == [signal.SIGTERM]
+        assert outer.got == [signal.SIGTERM]
+    finally:
+        outer.release()
+    before = signal.getsignal(signal.SIGINT)
+    with signals_held() as got:  # no outer hold: noted here, the previous handler untouched
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.01)
+    assert got == [signal.SIGINT] and signal.getsignal(signal.SIGINT) is before
+
+
 @pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
 def test_sweep_interrupted_once_its_conditions_are_done_keeps_them_all(tmp_path, sig, status):
     """The sweep through the study engine (no --rrd): a signal the moment stderr says
