@@ -306,8 +306,8 @@ def cocontraction_schedule(params, plant, theta, w, tau, cc, span_pct, dt=None, 
     model = InternalModel(params, plant, theta, w, dt)
     factors = 1.0 + span_pct / 100.0 * np.linspace(-1.0, 1.0, FF_CC_LEVELS)
 
-    def torque_error(F, k0=0):  # the internal model's joint torque less the plan's (N m), from step k0
-        return r_f * F[:, 0] - r_e * F[:, 1] - tau[k0:k0 + F.shape[0]]
+    def torque_error(F, k0=0):  # the internal model's joint torque less the plan's (N m), from step k0; F (..., n, 2)
+        return r_f * F[..., 0] - r_e * F[..., 1] - tau[k0:k0 + F.shape[-2]]
 
     runs, own = runs_for(True)
     try:
@@ -349,30 +349,28 @@ def _schedule(params, plant, theta, w, tau, ccs, factors, dt, b_ext, model, runs
                            "co-contraction schedule cannot weigh its lag (a bug: please report it)")
     E = np.empty((n, 2))
     switch_cost = math.radians(FF_CC_SWITCH_DEG)
+    L = np.stack(levels)  # (levels, n, 2)
+    J = L.shape[0]
     cur, run, lag, impulse, worst, worst_nms, switches = nominal, None, 0.0, 0.0, 0.0, 0.0, 0
     for s, k0 in enumerate(starts):
         k1 = min(n, k0 + seg)
-        best = None
         # each candidate level run over the segment from the run's own state (its
         # crossfade from the current level included): the lag it would leave; the
-        # candidates' runs side by side (one call in a batch), then weighed in order
-        cands = []
-        for j in range(FF_CC_LEVELS):
-            Ej = levels[j][k0:k1].copy()
-            if s and j != cur:
-                x = min(xf, k1 - k0)
-                wgt = ((np.arange(x) + 0.5) / x)[:, None]
-                Ej[:x] = (1.0 - wgt) * levels[cur][k0:k0 + x] + wgt * levels[j][k0:k0 + x]
-            rj = (run[0], type(run[1])(*(a.copy() for a in run[1]))) if s else model.start(levels[j][0])
-            cands.append((Ej, rj))
-        forces = runs.run([ModelRun(model, Ej, rj, k0) for Ej, rj in cands])
-        for j, ((Ej, rj), Fj) in enumerate(zip(cands, forces)):
-            err = torque_error(Fj, k0)
-            acc = lag + np.cumsum(err / bj[k0:k1]) * dt
-            cost = abs(float(acc[-1])) + switch_cost * (s > 0 and j != cur)
-            if best is None or cost < best[0]:
-                best = (cost, j, Ej, rj, err, acc)
-        _, nxt, E[k0:k1], run, err, acc = best
+        # candidates' runs side by side (one call in a batch), all forks of the run's
+        # state (a fresh start at each level's own equilibrium in the first segment)
+        C = L[:, k0:k1].copy()
+        if s:
+            x = min(xf, k1 - k0)
+            wgt = ((np.arange(x) + 0.5) / x)[:, None]
+            others = np.arange(J) != cur
+            C[others, :x] = ((1.0 - wgt) * L[cur, k0:k0 + x] + wgt * L[:, k0:k0 + x])[others]
+        out = runs.run([ModelRun(model, C[j], run, k0, fork=True) for j in range(J)])
+        F = np.stack([f for f, _ in out])  # (levels, k1 - k0, 2)
+        err = torque_error(F, k0)
+        acc = lag + np.cumsum(err / bj[k0:k1], axis=1) * dt
+        cost = (np.abs(acc[:, -1]) + switch_cost * (others if s else np.zeros(J, bool))).tolist()
+        nxt = min(range(J), key=cost.__getitem__)  # the first of the least (ties: the lower level)
+        E[k0:k1], run, err, acc = C[nxt], out[nxt][1], err[nxt], acc[nxt]
         switches += s > 0 and nxt != cur
         cur = nxt
         imp = impulse + np.cumsum(err) * dt

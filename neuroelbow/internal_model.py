@@ -60,6 +60,15 @@ class InternalModel:
         self._passive = None
         # the last concatenation of this and other models' plans for a batch (_plans_of)
         self._plans = None
+        self._mus = None  # muscle_in()'s constants
+
+    def muscle_in(self, n: int = 1):
+        """The MuscleIn of n runs of this model (rate mode, no random keys): start_many's."""
+        if self._mus is None:
+            rte, fmax, kse, mp = self.constants
+            self._mus = K.conform(K.MuscleIn(rte=rte, fmax=fmax, kse=kse, keys=np.zeros((1, 2, rte.shape[1]), np.uint64),
+                                             mp=mp, isi_cv=np.zeros(2), rate_mode=np.ones(2, np.uint8)))
+        return self._mus._replace(keys=np.zeros((n, 2, self._mus.rte.shape[1]), np.uint64))
 
     def start(self, e0):
         """A fresh state in equilibrium at excitations e0 (2,) and the plan's first length."""
@@ -69,11 +78,8 @@ class InternalModel:
         """(MuscleIn, UnitState) of len(e0) fresh runs, run r in equilibrium at
         excitations e0[r] and lengths lm0[r] (each row as start() makes it alone:
         engine.build_state works unit by unit)."""
-        n = e0.shape[0]
-        keys = np.zeros((n, 2, self.params.pool.n_units), np.uint64)  # rate mode draws nothing
-        st, (rte, fmax, kse), mp = engine.build_state(self.params, keys, e0, lm0, constants=self.constants)
-        mus = K.conform(K.MuscleIn(rte=rte, fmax=fmax, kse=kse, keys=keys, mp=mp, isi_cv=np.zeros(2),
-                                   rate_mode=np.ones(2, np.uint8)))
+        mus = self.muscle_in(e0.shape[0])  # rate mode draws nothing: zero keys
+        st, _, _ = engine.build_state(self.params, mus.keys, e0, lm0, constants=self.constants)
         return mus, st
 
     def forces(self, E, run=None, k0=0):
@@ -111,18 +117,25 @@ class ModelRun(NamedTuple):
     """One run of an internal model: excitations E (n, 2) from step k0 of its plan,
     from run = (MuscleIn, UnitState) (advanced in place) or, if None, from a fresh
     start at E[0]; damping: also each muscle's force-velocity damping (a fresh run
-    from step 0)."""
+    from step 0).  fork: run is left as it is, and the result is (forces, the run
+    advanced: a new (MuscleIn, UnitState)) -- the co-contraction schedule's
+    candidates, which all start from one state."""
 
     model: InternalModel
     E: np.ndarray
     run: tuple | None = None
     k0: int = 0
     damping: bool = False
+    fork: bool = False
 
 
 def _run_one(req):
     if req.damping:
         return req.model.damping_run(req.E)
+    if req.fork:
+        run = req.run if req.run is None else (req.run[0], type(req.run[1])(*(a.copy() for a in req.run[1])))
+        run = req.model.start(req.E[0]) if run is None else run
+        return req.model.forces(req.E, run, req.k0), run
     return req.model.forces(req.E, req.run, req.k0)
 
 
@@ -220,21 +233,25 @@ def _run_group(reqs):
     lm, vm, rows = _plans_of([q.model for q in reqs])
     # the passive runs of the models, in one pair of tables
     p_l, p_f, p_row = _passive_tables([q.model for q in reqs])
-    # the runs' states: fresh ones in equilibrium (one build for all), the others copied in
+    # the runs' states: fresh ones in equilibrium (one build for all), the others copied
+    # in (the runs that start from one state, a schedule's candidates, at once)
     fresh = [r for r, q in enumerate(reqs) if q.run is None]
-    cont = [r for r, q in enumerate(reqs) if q.run is not None]
-    e0 = np.array([reqs[r].E[0] for r in fresh]).reshape(-1, 2)
-    lm0 = np.array([reqs[r].model.lm[0] for r in fresh]).reshape(-1, 2)
-    mus, st0 = model0.start_many(e0, lm0)
+    sources: dict = {}
+    for r, q in enumerate(reqs):
+        if q.run is not None:
+            sources.setdefault(id(q.run[1]), (q.run[1], []))[1].append(r)
+    mus = model0.muscle_in(n)
     U = mus.rte.shape[1]
-    st = K.UnitState(*(np.empty((n, 2, U), getattr(st0, f).dtype) for f in _STATE_ROWS), ci=np.zeros((n, 2, 2)))
+    st0 = model0.start_many(np.array([reqs[r].E[0] for r in fresh]),
+                            np.array([reqs[r].model.lm[0] for r in fresh]))[1] if fresh else None
+    like = st0 if st0 is not None else next(iter(sources.values()))[0]
+    st = K.UnitState(*(np.empty((n, 2, U), getattr(like, f).dtype) for f in _STATE_ROWS), ci=np.zeros((n, 2, 2)))
     for f in _STATE_ROWS:
         a = getattr(st, f)
         if fresh:
             a[fresh] = getattr(st0, f)
-        if cont:
-            a[cont] = [getattr(reqs[r].run[1], f)[0] for r in cont]
-    mus = mus._replace(keys=np.zeros((n, 2, U), np.uint64))
+        for src, idx in sources.values():
+            a[idx] = getattr(src, f)[0]
     lens = [q.E.shape[0] for q in reqs]
     e_off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
     d_lens = [q.E.shape[0] if q.damping else 0 for q in reqs]
@@ -245,13 +262,26 @@ def _run_group(reqs):
     F = np.empty((2, E.shape[0]))
     D = np.empty((2, int(d_off[-1])))
     K.run_muscles_along_many(model0.dt, E, lm, vm, runs, mus, st, F, D, p_l, p_f, _smin(mus))
-    F, D = np.ascontiguousarray(F.T), np.ascontiguousarray(D.T)
-    for f in _STATE_ROWS:  # a continued run's state advances in place, as forces() advances it
+    F = np.ascontiguousarray(F.T)
+    D = np.ascontiguousarray(D.T) if D.size else np.empty((0, 2))
+    # a continued run's state advances in place, as forces() advances it; a fork's is
+    # its rows of this batch's state (views: the batch's arrays are this call's own)
+    advanced = [r for r, q in enumerate(reqs) if q.run is not None and not q.fork]
+    for f in _STATE_ROWS:
         a = getattr(st, f)
-        for r in cont:
+        for r in advanced:
             getattr(reqs[r].run[1], f)[0] = a[r]
-    return [(F[e_off[r]:e_off[r + 1]], D[d_off[r]:d_off[r + 1]]) if q.damping else F[e_off[r]:e_off[r + 1]]
-            for r, q in enumerate(reqs)]
+    out = []
+    for r, q in enumerate(reqs):
+        Fr = F[e_off[r]:e_off[r + 1]]
+        if q.damping:
+            out.append((Fr, D[d_off[r]:d_off[r + 1]]))
+        elif q.fork:
+            row = K.UnitState(*(getattr(st, f)[r:r + 1] for f in _STATE_ROWS), ci=st.ci[r:r + 1])
+            out.append((Fr, (model0.muscle_in(1) if q.run is None else q.run[0], row)))
+        else:
+            out.append(Fr)
+    return out
 
 
 def _plans_of(models):

@@ -545,6 +545,11 @@ def _along_block(q0, q1, parts, dt, e, lmtc, vmtc, runs, mus, st, force, damping
                    mus, st, force, damping, passive_l, passive_f, smin)
 
 
+# run_muscles_along_many's least steps per block: a block is one compiled call, whose
+# dispatch from Python (~30 us: its ~25 arrays unboxed) is then ~1/30 of its work
+ALONG_BLOCK_STEPS = 2000
+
+
 def run_muscles_along_many(dt, e, lmtc, vmtc, runs, mus, st, force, damping, passive_l, passive_f, smin):
     """Many runs of the controller's internal model (run_muscles_along) in one call:
     run r is trial r of mus / st (the state, updated in place), its row runs[r] =
@@ -555,9 +560,10 @@ def run_muscles_along_many(dt, e, lmtc, vmtc, runs, mus, st, force, damping, pas
     passive_l, passive_f (rows, M, U): the plans' passive runs' CE lengths and
     tendon forces (internal_model._passive_tables); smin (M, U): each muscle's
     suffix minima of its thresholds (_along_one).  The runs are independent, and so
-    are a rate-mode run's muscles: each (run, muscle) is one block of run_blocks, the
-    first muscle's parts before the second's (so a run's two halves seldom run at
-    once), each muscle's the longest first, to whichever thread is free; each run's
+    are a rate-mode run's muscles: each (run, muscle) is a part, the first muscle's
+    parts before the second's (so a run's two halves seldom run at once), each
+    muscle's the longest first, and consecutive parts of ALONG_BLOCK_STEPS steps or
+    more in all are a block of run_blocks, handed to whichever thread is free; each run's
     arithmetic is the one it has alone and only the scheduling differs (feedforward's
     batch learning), and the outputs are per muscle (force[m], damping[m]) so that two
     threads never write one cache line step after step.  Threads calling a compiled
@@ -566,6 +572,11 @@ def run_muscles_along_many(dt, e, lmtc, vmtc, runs, mus, st, force, damping, pas
     order = np.argsort(-runs[:, 2], kind="stable").astype(np.int64)
     M = e.shape[1]
     parts = np.stack([np.tile(order, M), np.repeat(np.arange(M, dtype=np.int64), order.shape[0])], axis=1)
-    n = parts.shape[0]
-    run_blocks(lambda q0, q1: _along_block(q0, q1, parts, dt, e, lmtc, vmtc, runs, mus, st, force, damping,
-                                           passive_l, passive_f, smin), n, per_thread=max(1, n))
+    # the blocks: consecutive parts of at least ALONG_BLOCK_STEPS steps together (a
+    # schedule's candidate round is 18 parts of 500 steps), the longer parts one each
+    steps = runs[parts[:, 0], 2]
+    ends = np.flatnonzero(np.diff(np.cumsum(steps) // ALONG_BLOCK_STEPS, prepend=0)) + 1
+    bounds = np.unique(np.concatenate([[0], ends, [parts.shape[0]]])).astype(np.int64)
+    nb = bounds.size - 1
+    run_blocks(lambda b0, b1: _along_block(bounds[b0], bounds[b1], parts, dt, e, lmtc, vmtc, runs, mus, st, force,
+                                           damping, passive_l, passive_f, smin), nb, per_thread=max(1, nb))
