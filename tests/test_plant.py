@@ -105,3 +105,10 @@ def test_trials_made_by_the_c_api_are_those_mujoco_mjdata_would_be(plant):
             moved = abs(after[0][K.A_QPOS][0] - before[K.A_QPOS][0])
             assert (moved < 1e-3) == kw["isometric"], moved  # the hold constraint is on exactly when isometric
             assert not c.warnings[i][:, 1].any()
+    # a warning MuJoCo counts in a C-made trial is read where check_warnings reads it
+    c = plant.make_trials(1, isometric=False, theta0_rad=1.0)
+    np.ctypeslib.as_array((ctypes.c_double * 2).from_address(int(c.addrs[0, K.A_CTRL])))[:] = (np.nan, 0.0)
+    step(plant.model._address, int(c.addrs[0, K.A_DATA]))
+    assert c.warnings[0][int(mujoco.mjtWarning.mjWARN_BADCTRL), 1] == 1
+    with pytest.raises(engine.SimulationError, match="trial 0: MuJoCo warned mjWARN_BADCTRL"):
+        engine.check_warnings(c.warnings, 0, 1, plant.dt, skip=np.zeros(1, bool))
