@@ -133,8 +133,8 @@ def _run_one(req):
     if req.damping:
         return req.model.damping_run(req.E)
     if req.fork:
-        run = req.run if req.run is None else (req.run[0], type(req.run[1])(*(a.copy() for a in req.run[1])))
-        run = req.model.start(req.E[0]) if run is None else run
+        run = req.model.start(req.E[0]) if req.run is None else (
+            req.run[0], type(req.run[1])(*(a.copy() for a in req.run[1])))
         return req.model.forces(req.E, run, req.k0), run
     return req.model.forces(req.E, req.run, req.k0)
 
@@ -262,8 +262,7 @@ def _run_group(reqs):
     F = np.empty((2, E.shape[0]))
     D = np.empty((2, int(d_off[-1])))
     K.run_muscles_along_many(model0.dt, E, lm, vm, runs, mus, st, F, D, p_l, p_f, _smin(mus))
-    F = np.ascontiguousarray(F.T)
-    D = np.ascontiguousarray(D.T) if D.size else np.empty((0, 2))
+    F, D = np.ascontiguousarray(F.T), np.ascontiguousarray(D.T)
     # a continued run's state advances in place, as forces() advances it; a fork's is
     # its rows of this batch's state (views: the batch's arrays are this call's own)
     advanced = [r for r, q in enumerate(reqs) if q.run is not None and not q.fork]
