@@ -269,7 +269,8 @@ class Plant:
             raise ValueError("theta0_rad is needed for a moving trial")
         hold = self.model.equality("hold").id
         addrs = np.empty((n, K.NADDR), dtype=np.int64)
-        if python:
+        layout = None if python else _data_layout(self.model)
+        if layout is None:  # MjData objects: asked for, or this MuJoCo's mjData was not recognised
             datas = []
             for i in range(n):
                 d = mujoco.MjData(self.model)
@@ -280,10 +281,8 @@ class Plant:
                 addrs[i, K.A_DATA] = d._address
                 for col, name in _ADDR_FIELDS.items():
                     addrs[i, col] = getattr(d, name).ctypes.data
-            return Trials(datas=datas, addrs=addrs, warnings=[warning_counters(self.model, d._address)
-                                                              for d in datas])
+            return Trials(datas=datas, addrs=addrs, warnings=[warning_counters(d) for d in datas])
         api = _c_api()
-        layout = _data_layout(self.model)
         m = self.model._address
         owned = _OwnedData(api)
         warnings = []
@@ -292,14 +291,14 @@ class Plant:
             if not ptr:
                 raise MemoryError(f"MuJoCo could not allocate trial {i}'s mjData (mj_makeData)")
             owned.ptrs.append(ptr)
-            words = (ctypes.c_uint64 * layout.nwords).from_address(ptr)
             addrs[i, K.A_DATA] = ptr
-            for col, off in layout.pointers.items():
-                addrs[i, col] = words[off]
+            for col, word in layout.pointers.items():
+                addrs[i, col] = ctypes.c_uint64.from_address(ptr + 8 * word).value
             ctypes.c_double.from_address(int(addrs[i, K.A_QPOS])).value = theta0
-            ctypes.c_uint8.from_address(int(layout.eq_active(words)) + hold).value = 1 if isometric else 0
+            eq = ctypes.c_uint64.from_address(ptr + 8 * layout.eq_word).value
+            ctypes.c_uint8.from_address(eq + hold).value = 1 if isometric else 0
             api.mj_forward(m, ptr)
-            warnings.append(warning_counters(self.model, ptr))
+            warnings.append(_counters_at(ptr + layout.warning_offset))
         return Trials(datas=owned, addrs=addrs, warnings=warnings)
 
 
@@ -309,11 +308,14 @@ _ADDR_FIELDS = {K.A_QPOS: "qpos", K.A_QVEL: "qvel", K.A_CTRL: "ctrl", K.A_QFRC_A
 _NWARNING = int(mujoco.mjtWarning.mjNWARNING)
 
 
-def warning_counters(model: mujoco.MjModel, address: int) -> np.ndarray:
-    """The warning counters of the mjData at address (a data of model; a mujoco.MjData's
-    is its _address): an (mjNWARNING, 2) int32 view, columns lastinfo and number."""
-    off = _data_layout(model).warning_offset
-    return np.ctypeslib.as_array((ctypes.c_int32 * (2 * _NWARNING)).from_address(address + off)).reshape(_NWARNING, 2)
+def warning_counters(d: mujoco.MjData) -> np.ndarray:
+    """A mujoco.MjData's warning counters as the loop's trials keep them: an
+    (mjNWARNING, 2) int32 view, columns lastinfo and number."""
+    return _counters_at(d.warning.lastinfo.ctypes.data)
+
+
+def _counters_at(address: int) -> np.ndarray:
+    return np.ctypeslib.as_array((ctypes.c_int32 * (2 * _NWARNING)).from_address(address)).reshape(_NWARNING, 2)
 
 
 @functools.cache
@@ -334,70 +336,56 @@ def _c_api():
 
 @dataclass(frozen=True)
 class _Layout:
-    """Where, in an mjData of one model, the loop's fields are: pointers {address
-    column: word index of the field's pointer}, eq_active's pointer's word, and the
-    byte offset of the inline warning counters; nwords: the words to read."""
+    """Where the loop's fields are in an mjData struct: pointers {address column: index
+    of the 8-byte word that holds the field's address}, eq_active's word, and the byte
+    offset of the inline warning counters."""
 
     pointers: dict
     eq_word: int
     warning_offset: int
-    nwords: int
-
-    def eq_active(self, words) -> int:
-        return words[self.eq_word]
 
 
-_LAYOUT: list = []  # the mjData layout, read once (the struct's, the same for every model)
+# the words _data_layout reads after the warning counters, at most: MuJoCo 4.1's
+# qfrc_constraint pointer is the 149th (the pointers of mjData's arrays follow its
+# counters, timers and sizes); the search stops at the last field found
+_SCAN_WORDS = 1024
+_LAYOUT: list = []  # [the mjData layout, or None if not recognised], read once per process
 
 
-def _data_layout(model: mujoco.MjModel) -> _Layout:
+def _data_layout(model: mujoco.MjModel) -> _Layout | None:
     """The layout of this MuJoCo's mjData struct (the same for every model), read once
-    off probe mujoco.MjData of model: each field's
-    pointer is the word of the struct that holds its array's address, the warning
-    counters are where the probe's marked counters are.  Fields are found by value
-    (no struct definition is assumed), and the answer is checked on a second probe,
-    so a MuJoCo whose mjData differs gives a clear error, not a wrong address."""
+    off two probe mujoco.MjData of model, or None if it is not recognised (make_trials
+    then makes MjData objects).  The warning counters are where the probe's binding
+    says they are; each field's pointer is the first word after them that holds the
+    field's address (read one word at a time, and no further than the last field
+    found: every word read is inside the struct), and the answer is checked on the
+    second probe.  No struct definition is assumed."""
     if _LAYOUT:
         return _LAYOUT[0]
     probes = [mujoco.MjData(model) for _ in range(2)]
-    want = {col: name for col, name in _ADDR_FIELDS.items()}
-    want["eq"] = "eq_active"
-    marks = [(0x4E450000 + 2 * w, 0x4E450001 + 2 * w) for w in range(_NWARNING)]
-    for w, (a, b) in enumerate(marks):
-        probes[0].warning[w].lastinfo, probes[0].warning[w].number = a, b
-    found, warn = {}, None
-    targets = {getattr(probes[0], name).ctypes.data: key for key, name in want.items()}
-    limit = 1 << 21  # bytes: far beyond any mjData struct; the search ends when all are found
-    off, page = 0, 512
-    while (len(found) < len(want) or warn is None) and off * 8 < limit:
-        words = np.ctypeslib.as_array((ctypes.c_uint64 * page).from_address(probes[0]._address + 8 * off))
-        for j in np.flatnonzero(np.isin(words, list(targets))):
-            found.setdefault(targets[int(words[j])], off + int(j))
-        if warn is None:
-            ints = words.view(np.int32)
-            hit = np.flatnonzero(ints == marks[0][0])
-            for h in hit:
-                seq = ints[h:h + 2 * _NWARNING]
-                if seq.size == 2 * _NWARNING and all(seq[2 * w] == a and seq[2 * w + 1] == b
-                                                     for w, (a, b) in enumerate(marks)):
-                    warn = 8 * off + 4 * int(h)
+    want = dict(_ADDR_FIELDS, eq="eq_active")
+    p = probes[0]
+    warn = p.warning.lastinfo.ctypes.data - p._address
+    layout = None
+    if (p.warning.number.ctypes.data == p._address + warn + 4 and p.warning.lastinfo.strides == (8,)
+            and p.eq_active.itemsize == 1 and all(getattr(p, f).dtype == np.float64 for f in _ADDR_FIELDS.values())):
+        targets = {getattr(p, name).ctypes.data: key for key, name in want.items()}
+        found: dict = {}
+        w0 = (warn + 7) // 8
+        for i in range(w0, w0 + _SCAN_WORDS):
+            key = targets.get(ctypes.c_uint64.from_address(p._address + 8 * i).value)
+            if key is not None:
+                found.setdefault(key, i)
+                if len(found) == len(want):
                     break
-        off += page
-    for w in range(_NWARNING):
-        probes[0].warning[w].lastinfo = probes[0].warning[w].number = 0
-    if probes[0].eq_active.itemsize != 1 or any(getattr(probes[0], n).dtype != np.float64 for n in _ADDR_FIELDS.values()):
-        found.clear()  # the loop writes eq_active as one byte and reads the fields as doubles
-    if len(found) < len(want) or warn is None:
-        raise RuntimeError("this MuJoCo's mjData layout was not recognised (fields "
-                           f"{sorted(set(want.values()) - {want[k] for k in found})} not found)")
-    nwords = max(found.values()) + 1
-    check = (ctypes.c_uint64 * nwords).from_address(probes[1]._address)
-    for key, name in want.items():
-        if check[found[key]] != getattr(probes[1], name).ctypes.data:
-            raise RuntimeError(f"this MuJoCo's mjData layout was not recognised ({name} moves between datas)")
-    eq = found.pop("eq")
-    _LAYOUT.append(_Layout(pointers=found, eq_word=eq, warning_offset=warn, nwords=nwords))
-    return _LAYOUT[0]
+        q = probes[1]
+        if len(found) == len(want) and q.warning.lastinfo.ctypes.data - q._address == warn and all(
+                ctypes.c_uint64.from_address(q._address + 8 * found[key]).value == getattr(q, name).ctypes.data
+                for key, name in want.items()):
+            eq = found.pop("eq")
+            layout = _Layout(pointers=found, eq_word=eq, warning_offset=warn)
+    _LAYOUT.append(layout)
+    return layout
 
 
 class _OwnedData:

@@ -112,3 +112,16 @@ def test_trials_made_by_the_c_api_are_those_mujoco_mjdata_would_be(plant):
     assert c.warnings[0][int(mujoco.mjtWarning.mjWARN_BADCTRL), 1] == 1
     with pytest.raises(engine.SimulationError, match="trial 0: MuJoCo warned mjWARN_BADCTRL"):
         engine.check_warnings(c.warnings, 0, 1, plant.dt, skip=np.zeros(1, bool))
+
+
+def test_trials_are_mjdata_when_this_mujocos_struct_is_not_recognised(params, plant, monkeypatch):
+    """make_trials finds its fields in a probe MjData's struct; if it cannot (another
+    MuJoCo's layout), the trials are mujoco.MjData objects and the run is the same."""
+    from neuroelbow import plant as P
+
+    keys, e = keys_for(2), np.array([[20.0, 0.0], [40.0, 5.0]])
+    ref = engine.run(params, plant, keys, 300, excitation=e)
+    monkeypatch.setattr(P, "_LAYOUT", [None])
+    assert all(isinstance(d, mujoco.MjData) for d in plant.make_trials(2, isometric=True).datas)
+    again = engine.run(params, plant, keys, 300, excitation=e)
+    assert np.array_equal(ref.hist, again.hist)

@@ -325,7 +325,7 @@ def test_mujoco_reset_on_bad_acceleration_is_an_error(tmp_path):
 def test_any_mujoco_warning_stops_the_run(model):
     d, d2 = mujoco.MjData(model.plant.model), mujoco.MjData(model.plant.model)
     d2.warning[int(mujoco.mjtWarning.mjWARN_BADCTRL)].number = 1
-    counters = [warning_counters(model.plant.model, x._address) for x in (d, d2)]  # read as the loop's trials are
+    counters = [warning_counters(x) for x in (d, d2)]  # read as the loop's trials are
     with pytest.raises(engine.SimulationError, match="trial 1: MuJoCo warned mjWARN_BADCTRL"):
         engine.check_warnings(counters, 0, 1000, 0.001, skip=np.zeros(2, bool))
     engine.check_warnings(counters, 0, 1000, 0.001, skip=np.array([False, True]))  # stopped trials: own cause
