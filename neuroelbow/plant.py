@@ -269,7 +269,7 @@ class Plant:
             raise ValueError("theta0_rad is needed for a moving trial")
         hold = self.model.equality("hold").id
         addrs = np.empty((n, K.NADDR), dtype=np.int64)
-        layout = None if python else _data_layout(self.model)
+        layout = None if python else data_layout(self.model)
         if layout is None:  # MjData objects: asked for, or this MuJoCo's mjData was not recognised
             datas = []
             for i in range(n):
@@ -345,14 +345,14 @@ class _Layout:
     warning_offset: int
 
 
-# the words _data_layout reads after the warning counters, at most: MuJoCo 4.1's
+# the words data_layout reads after the warning counters, at most: MuJoCo 4.1's
 # qfrc_constraint pointer is the 149th (the pointers of mjData's arrays follow its
 # counters, timers and sizes); the search stops at the last field found
 _SCAN_WORDS = 1024
 _LAYOUT: list = []  # [the mjData layout, or None if not recognised], read once per process
 
 
-def _data_layout(model: mujoco.MjModel) -> _Layout | None:
+def data_layout(model: mujoco.MjModel) -> _Layout | None:
     """The layout of this MuJoCo's mjData struct (the same for every model), read once
     off two probe mujoco.MjData of model, or None if it is not recognised (make_trials
     then makes MjData objects).  The warning counters are where the probe's binding

@@ -121,7 +121,7 @@ def test_trials_are_mjdata_when_this_mujocos_struct_is_not_recognised(params, pl
 
     keys, e = keys_for(2), np.array([[20.0, 0.0], [40.0, 5.0]])
     ref = engine.run(params, plant, keys, 300, excitation=e)
-    monkeypatch.setattr(P, "_LAYOUT", [None])
+    monkeypatch.setattr(P, "data_layout", lambda model: None)
     assert all(isinstance(d, mujoco.MjData) for d in plant.make_trials(2, isometric=True).datas)
     again = engine.run(params, plant, keys, 300, excitation=e)
     assert np.array_equal(ref.hist, again.hist)
