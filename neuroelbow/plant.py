@@ -346,9 +346,10 @@ class _Layout:
 
 
 # the words data_layout reads after the warning counters, at most: MuJoCo 4.1's
-# qfrc_constraint pointer is the 149th (the pointers of mjData's arrays follow its
-# counters, timers and sizes); the search stops at the last field found
-_SCAN_WORDS = 1024
+# qfrc_constraint pointer is the 149th, and its mjData has ~250 pointer words more after
+# them (the pointers of the struct's arrays follow its counters, timers and sizes); the
+# search stops at the last field found
+_SCAN_WORDS = 256
 _LAYOUT: list = []  # [the mjData layout, or None if not recognised], read once per process
 
 
@@ -357,9 +358,9 @@ def data_layout(model: mujoco.MjModel) -> _Layout | None:
     off two probe mujoco.MjData of model, or None if it is not recognised (make_trials
     then makes MjData objects).  The warning counters are where the probe's binding
     says they are; each field's pointer is the first word after them that holds the
-    field's address (read one word at a time, and no further than the last field
-    found: every word read is inside the struct), and the answer is checked on the
-    second probe.  No struct definition is assumed."""
+    field's address, read one word at a time up to the last field found (never past
+    it, so never past the struct) and at most _SCAN_WORDS words; the answer is checked
+    on the second probe.  No struct definition is assumed."""
     if _LAYOUT:
         return _LAYOUT[0]
     probes = [mujoco.MjData(model) for _ in range(2)]
