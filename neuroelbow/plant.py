@@ -346,10 +346,10 @@ class _Layout:
 
 
 # the words data_layout reads after the warning counters, at most: MuJoCo 4.1's
-# qfrc_constraint pointer is the 149th, and its mjData has ~250 pointer words more after
-# them (the pointers of the struct's arrays follow its counters, timers and sizes); the
-# search stops at the last field found
-_SCAN_WORDS = 256
+# qfrc_constraint pointer is the 149th, and 83 more pointers follow it in its mjData
+# (mujoco.introspect), so 224 words are inside that struct; the search stops at the
+# last field found
+_SCAN_WORDS = 224
 _LAYOUT: list = []  # [the mjData layout, or None if not recognised], read once per process
 
 
