@@ -110,6 +110,34 @@ def import_time_s(report: str) -> float:
     return total / 1e6
 
 
+def sources_precompiled() -> bool:
+    """Whether a new process loads this package's modules from bytecode: Python may
+    write it (the bench's round 0 then does), or every module's is beside it and
+    current (a non-editable install writes it; an editable one under
+    PYTHONDONTWRITEBYTECODE has none, or stale files, and compiles every module from
+    source in every process)."""
+    from pathlib import Path
+
+    return not sys.flags.dont_write_bytecode or all(bytecode_current(p) for p in Path(__file__).parent.glob("*.py"))
+
+
+def bytecode_current(src) -> bool:
+    """Whether the source file src has bytecode in its __pycache__ that Python would load
+    (its header's magic number, and for a timestamp-checked file the source's mtime and
+    size)."""
+    import importlib.util
+
+    try:
+        with open(importlib.util.cache_from_source(str(src)), "rb") as f:
+            head = f.read(16)
+    except OSError:
+        return False
+    st = os.stat(src)
+    stamp = (int(st.st_mtime) & 0xFFFFFFFF).to_bytes(4, "little") + (st.st_size & 0xFFFFFFFF).to_bytes(4, "little")
+    # the header: magic, flags (0: checked by the source's mtime and size), mtime, size
+    return head[:4] == importlib.util.MAGIC_NUMBER and (head[4:8] != bytes(4) or head[8:16] == stamp)
+
+
 def bench_startup(log, floor_parts, cold: bool = True, rounds: int = 5) -> dict:
     """(i) start-up and the whole process, in fresh processes, rounds alternate rounds
     (each round runs every item once, then the floor (b) in this process), as medians;
@@ -159,6 +187,10 @@ def bench_startup(log, floor_parts, cold: bool = True, rounds: int = 5) -> dict:
                 "i_importtime_command_ratio": ratio("importtime_command", "importtime_base")})
     log(f"(i) start-up, fresh processes, medians of {rounds} alternate rounds (ratio: median of the rounds' "
         f"ratios); load average {host_load()}")
+    if not sources_precompiled():
+        log("(i)   note: this package's modules have no bytecode beside them and Python may not write it "
+            "(PYTHONDONTWRITEBYTECODE, a read-only tree): every process compiles them from source (~0.2 s "
+            "of the protocol); a non-editable install (`pip install .`) has it")
     log(f"(i)   `python -c '{BASE_IMPORT}'` {med['import_base']:.2f} s: the base of the next three")
     log(f"(i)   `python -c 'import neuroelbow.cli'` {med['import_cli']:.2f} s ({out['i_import_cli_ratio']:.2f}x); "
         f"`neuroelbow --help` {med['help']:.2f} s ({out['i_help_ratio']:.2f}x); `neuroelbow params` "

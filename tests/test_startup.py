@@ -101,3 +101,19 @@ def test_an_error_of_the_kernels_is_one_line_without_importing_them_first(tmp_pa
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 2 and "does not compile" in p.stderr, p.stderr
     assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+def test_the_bench_tells_stale_or_missing_bytecode(tmp_path):
+    """bench --startup notes when every process would compile the package from source
+    (an editable install under PYTHONDONTWRITEBYTECODE: ~0.2 s of each measured process)."""
+    import py_compile
+
+    from neuroelbow.bench_processes import bytecode_current
+
+    src = tmp_path / "m.py"
+    src.write_text("x = 1\n")
+    assert not bytecode_current(src)  # none yet
+    py_compile.compile(str(src))
+    assert bytecode_current(src)
+    src.write_text("x = 12\n")  # another size: the bytecode is stale
+    assert not bytecode_current(src)
