@@ -29,7 +29,7 @@ from .jit import ijit, jit
 # numba's cache checks only this file: the files whose values the compiled code below
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current)
 SOURCES_SHA256 = {
-    "jit.py": "6584176715db78b76536794da26443195b1b8be99dce09e8f4d23b6af7af31cc",
+    "jit.py": "dbef4c0d9d2e9961fe79007010ab053218de4715437b84fe7c309259cfb3788b",
 }
 
 # --- controller kinds: a ControlIn.kind; control_excitations has a branch for each -----

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .checks import number
-from .jit import get_num_threads
+from .jit import get_num_threads, run_blocks
 from .params import ModelParams, ParameterError
 from .pool import peak_forces
 
@@ -189,20 +189,6 @@ class EmgResult:
         return np.arange(self.detail.shape[1]) / self.fs_hz
 
 
-def _in_threads(fn, items: list) -> list:
-    """[fn(x) for x in items], on get_num_threads() Python threads: for calls that
-    spend their time in code that releases the GIL (NumPy's loops).  The first
-    exception raised is raised here, after every call ended."""
-    k = max(1, min(get_num_threads(), len(items)))
-    if k == 1:
-        return [fn(x) for x in items]
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(k, thread_name_prefix="neuroelbow-emg") as pool:
-        futures = [pool.submit(fn, x) for x in items]
-    return [f.result() for f in futures]
-
-
 # trials folded together by EmgAccumulator.consume: a block's samples (2 muscles x 4,000
 # per 1,000-step chunk at 4 kHz, ~1 MB with its Welch segments) stay in a core's cache
 FOLD_BLOCK_TRIALS = 8
@@ -276,9 +262,14 @@ class EmgAccumulator:
             a, b = min(max(w0 - s0, 0), n), min(max(w1 - s0, 0), n)
             if b <= a:
                 continue
-            parts = [slice(j, j + FOLD_BLOCK_TRIALS) for j in range(0, rows.size, FOLD_BLOCK_TRIALS)]
-            carries = _in_threads(lambda p: self._fold(rows[p], noisy, clean, a, b, carry[p]), parts)
-            self.groups[gi] = (rows, w0, w1, np.concatenate(carries, axis=0))
+            carries = {}  # each block's new Welch carry, by its first row
+
+            def fold(i0, i1, rows=rows, carry=carry, a=a, b=b):
+                carries[i0] = self._fold(rows[i0:i1], noisy, clean, a, b, carry[i0:i1])
+
+            blocks = -(-rows.size // FOLD_BLOCK_TRIALS)
+            run_blocks(fold, rows.size, per_thread=max(1, -(-blocks // get_num_threads())))
+            self.groups[gi] = (rows, w0, w1, np.concatenate([carries[i] for i in sorted(carries)], axis=0))
         # the tail (MUAPs that run past the chunk) becomes the next chunk's start
         for buf in (self.emg, self.rect):
             buf[:, :, :self.tail] = buf[:, :, n:n + self.tail]

@@ -148,7 +148,8 @@ def pjit(fn):
 
 def run_blocks(fn, n: int, per_thread: int = 1) -> None:
     """fn(i0, i1) over contiguous blocks of range(n) in parallel, on get_num_threads()
-    threads (at most n); fn a GIL-free compiled call (nogil).  per_thread = 1: one block
+    threads (at most n); fn a call that releases the GIL (a nogil compiled call, or
+    NumPy's loops: emg.EmgAccumulator's fold).  per_thread = 1: one block
     per thread, numba's static schedule (sizes differing by at most one, the larger
     first; the calling thread runs the first).  per_thread > 1: that many blocks per
     thread (at most n in all), handed out in order to whichever thread is free, so

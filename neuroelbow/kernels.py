@@ -73,10 +73,10 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
-    "jit.py": "6584176715db78b76536794da26443195b1b8be99dce09e8f4d23b6af7af31cc",
+    "jit.py": "dbef4c0d9d2e9961fe79007010ab053218de4715437b84fe7c309259cfb3788b",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
-    "muscle_kernels.py": "4a3e8ab4707a128ddfadee1fbef39ab7b422d8f010b4b1e100fd5580fd674c97",
-    "control_kernels.py": "7f84176563f31f1239b8b08a66426b68ebda4c81d905ee969022cdb02fa456eb",
+    "muscle_kernels.py": "0ef52e2ff887d6a494df3991650ca050534183e48d12bb8c8db3a41e329a6623",
+    "control_kernels.py": "e2877f1f6374c0258816cec8df13782df2a611bbb7fa0751a37aaf34f870f9ec",
 }
 
 

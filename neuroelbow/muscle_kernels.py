@@ -30,7 +30,7 @@ from .kernel_inputs import *  # noqa: F401,F403
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
-    "jit.py": "6584176715db78b76536794da26443195b1b8be99dce09e8f4d23b6af7af31cc",
+    "jit.py": "dbef4c0d9d2e9961fe79007010ab053218de4715437b84fe7c309259cfb3788b",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
 }
 

@@ -269,37 +269,34 @@ class Plant:
             raise ValueError("theta0_rad is needed for a moving trial")
         hold = self.model.equality("hold").id
         addrs = np.empty((n, K.NADDR), dtype=np.int64)
+        api, m = _c_api(), self.model._address
         layout = None if python else data_layout(self.model)
-        if layout is None:  # MjData objects: asked for, or this MuJoCo's mjData was not recognised
-            datas = []
-            for i in range(n):
-                d = mujoco.MjData(self.model)
-                d.qpos[0] = theta0
-                d.eq_active[hold] = 1 if isometric else 0
-                mujoco.mj_forward(self.model, d)
-                datas.append(d)
-                addrs[i, K.A_DATA] = d._address
-                for col, name in _ADDR_FIELDS.items():
-                    addrs[i, col] = getattr(d, name).ctypes.data
-            return Trials(datas=datas, addrs=addrs, warnings=[warning_counters(d) for d in datas])
-        api = _c_api()
-        m = self.model._address
-        owned = _OwnedData(api)
+        # MjData objects when asked for, or when this MuJoCo's mjData was not recognised
+        datas = [] if layout is None else _OwnedData(api)
         warnings = []
         for i in range(n):
-            ptr = api.mj_makeData(m)
-            if not ptr:
-                raise MemoryError(f"MuJoCo could not allocate trial {i}'s mjData (mj_makeData)")
-            owned.ptrs.append(ptr)
+            if layout is None:
+                d = mujoco.MjData(self.model)
+                datas.append(d)
+                ptr = d._address
+                fields = {col: getattr(d, name).ctypes.data for col, name in _ADDR_FIELDS.items()}
+                eq, counters = d.eq_active.ctypes.data, warning_counters(d)
+            else:
+                ptr = api.mj_makeData(m)
+                if not ptr:
+                    raise MemoryError(f"MuJoCo could not allocate trial {i}'s mjData (mj_makeData)")
+                datas.ptrs.append(ptr)
+                fields = {col: ctypes.c_uint64.from_address(ptr + 8 * w).value for col, w in layout.pointers.items()}
+                eq = ctypes.c_uint64.from_address(ptr + 8 * layout.eq_word).value
+                counters = _counters_at(ptr + layout.warning_offset)
             addrs[i, K.A_DATA] = ptr
-            for col, word in layout.pointers.items():
-                addrs[i, col] = ctypes.c_uint64.from_address(ptr + 8 * word).value
-            ctypes.c_double.from_address(int(addrs[i, K.A_QPOS])).value = theta0
-            eq = ctypes.c_uint64.from_address(ptr + 8 * layout.eq_word).value
+            for col, a in fields.items():
+                addrs[i, col] = a
+            ctypes.c_double.from_address(fields[K.A_QPOS]).value = theta0
             ctypes.c_uint8.from_address(eq + hold).value = 1 if isometric else 0
             api.mj_forward(m, ptr)
-            warnings.append(_counters_at(ptr + layout.warning_offset))
-        return Trials(datas=owned, addrs=addrs, warnings=warnings)
+            warnings.append(counters)
+        return Trials(datas=datas, addrs=addrs, warnings=warnings)
 
 
 # the address table's columns (kernels.A_*) and the mjData fields they point to
