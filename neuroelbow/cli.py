@@ -116,7 +116,7 @@ def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
                      "e.g. paper,common-drive")
     model_opts(iso)
     rrd_opts(iso, trial="which trial to record, counted over all levels (default 0)")
-    iso.set_defaults(func=cmd_isometric, flags=FLAGS)
+    iso.set_defaults(runs_loop=True, func=cmd_isometric, flags=FLAGS)
 
     def flex_common(sp):
         sp.add_argument("--amplitude", default=40.0, type=number, help="flexion amplitude in deg (default 40)")
@@ -144,7 +144,7 @@ def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
     flex.add_argument("--plot", help="write the mean spectra of speed and acceleration over the CV window as PNG here")
     flex_common(flex)
     rrd_opts(flex)
-    flex.set_defaults(func=cmd_flex, flags=FLAGS)
+    flex.set_defaults(runs_loop=True, func=cmd_flex, flags=FLAGS)
 
     sweep = sub.add_parser("sweep", help="slow flexion over speeds x resistances")
     sweep.add_argument("--speeds", default=[5.0, 10.0], type=float_list, help="target speeds in deg/s (default 5,10)")
@@ -157,7 +157,7 @@ def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
     rrd_opts(sweep, trial=False)
     sweep.add_argument("--rrd-condition", type=float_list,
                        help="SPEED,RESISTANCE of the condition to record (default: the first)")
-    sweep.set_defaults(func=cmd_sweep, flags=SWEEP_FLAGS)
+    sweep.set_defaults(runs_loop=True, func=cmd_sweep, flags=SWEEP_FLAGS)
 
     st = sub.add_parser("study", help="a factorial study from a TOML file, in chunks, to Parquet tables")
     st.add_argument("study", help="the study file (TOML: scenario, trials, seed, [factors], [params], ...)")
@@ -188,7 +188,7 @@ def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
     demo.add_argument("--overwrite", action="store_true", help="write into a non-empty --out, replacing the "
                       "demo's outputs there (isometric.json, flex.json, fig3.png)")
     rrd_opts(demo, trial=False)
-    demo.set_defaults(func=cmd_demo)
+    demo.set_defaults(runs_loop=True, func=cmd_demo)
 
     bench = sub.add_parser("bench", help="speed against this machine's floor")
     bench.add_argument("--json", help="write the numbers as JSON here")
@@ -341,6 +341,11 @@ def _loaded_errors() -> tuple:
 def _main(argv) -> int:
     parser = build_parser(lazy=True)
     args = parser.parse_args(argv)
+    ahead = None
+    if getattr(args, "runs_loop", False):  # a cold numba cache: compile the unit kernel alongside
+        from . import compile_ahead as ahead
+
+        ahead.start()
     from .io import NonFiniteResultError, Terminated
     from .params import ParameterError
 
@@ -366,6 +371,9 @@ def _main(argv) -> int:
     except KeyboardInterrupt:
         print("neuroelbow: interrupted", file=sys.stderr)
         return EXIT_SIGINT
+    finally:
+        if ahead is not None:  # a command that ended before its loop
+            ahead.stop()
 
 
 if __name__ == "__main__":

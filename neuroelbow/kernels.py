@@ -57,6 +57,7 @@ from numba import prange
 from numba.core import types
 from numba.extending import intrinsic
 
+from . import compile_ahead
 from .params import ModelParams
 # the JIT policy and the loop's inputs and constants, re-exported: K.pjit, K.ControlIn, K.P_*, ...
 from .jit import *  # noqa: F401,F403
@@ -209,6 +210,12 @@ def closed_loop(k0, k1, dt, plant, muscles, state, kind, e0, plan, fb, inv, fld,
     use_emg = out.emg.shape[0] == nt
     nsens = max(plant.s_angle, plant.s_velocity, plant.s_torque) + 1
     use_ci = bool(muscles.mp[P_CI_SD] > 0.0) and state.ci.shape[0] == nt
+    if compile_ahead.pending():  # a cold cache: a helper compiles the unit kernel (neuroelbow.compile_ahead)
+        if use_emg:  # meanwhile, the loop's other callee
+            add_muaps.compile(tuple(numba.typeof(a) for a in (
+                np.int64(0), np.int64(k0), float(dt), state.out_s, state.ts, out.emg_amp, out.emg_lam, out.emg_fs,
+                out.emg, out.emg_rect)))
+        compile_ahead.wait()
     run_blocks(lambda i0, i1: closed_loop_block(i0, i1, k0, k1, dt, plant, muscles, state, kind, e0, plan, fb, inv,
                                                 fld, batch, out, count, use_emg, use_ci, nsens),
                nt, per_thread=BLOCKS_PER_THREAD)
