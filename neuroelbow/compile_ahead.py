@@ -1,18 +1,18 @@
 """Compile ahead: with numba's cache cold, a helper process compiles the motor-unit
-kernel while the command loads its model and compiles the rest.
+kernel while the command loads its model and compiles the loop.
 
-A first run compiles the closed loop (kernels.closed_loop_block) for ~6-7 s of its
-~10 s, one function after another in one thread: numba compiles a function's callees
-before the function, and holds one lock while it does.  The unit kernel
-(muscle_kernels.muscles_step_trial) is ~2-3 s of it and needs nothing the run knows:
-its argument types are fixed (unit_kernel_signature).  So a command that runs the loop
-starts, before its own imports, a helper Python process that compiles that kernel
-into numba's cache (the one this process uses: the environment is inherited); this
-process meanwhile imports, builds its trials and compiles the kernels it needs first,
-then compiles the surface EMG's kernel (kernels.add_muaps) and waits for the helper
-(kernels.closed_loop calls wait) before it compiles the loop, which then loads the
+A first run spends most of its time compiling, and numba compiles one function after
+another in one thread, a function's callees before it, under one lock.  The closed
+loop (kernels.closed_loop_block) calls the unit kernel (ccalls.unit_step_c, the
+C-callable form of muscle_kernels.muscles_step_trial: ~3 s to compile) through its
+address, not as a callee, so the two compile apart, and the unit kernel's types are
+fixed (a C signature).  A command that runs the loop starts, before its own imports, a
+helper Python process that compiles the unit kernel into numba's cache (the one this
+process uses: the environment is inherited); this process meanwhile imports, builds
+its trials and compiles the kernels it needs, the loop among them, and waits for the
+helper only before it runs the loop (kernels.closed_loop calls wait), then loads the
 unit kernel from the cache: the code it would have compiled itself, bit for bit
-(numba's cache is keyed by the function's source and the argument types).
+(numba's cache is keyed by the function's source and types).
 
 Only where the cache looks cold (likely_cold: the unit kernel's cache index is missing
 or older than its source); a warm start spawns nothing.  Off with the environment
@@ -20,11 +20,11 @@ variable NEUROELBOW_COMPILE_AHEAD=0, and under NUMBA_DISABLE_JIT.  The helper en
 when it has compiled, or when this process ends (its standard input, a pipe from
 this process, closes: the "lifeline"), or at stop(); it ignores Ctrl-C (the terminal
 sends it to the whole process group; this process handles it).  Whatever goes wrong in
-the helper only costs time: the loop's compile then compiles the kernel itself.
+the helper only costs time: the loop's first run then compiles the unit kernel itself.
 
-Measured by `neuroelbow bench --startup` (the cold protocol) and by the comparison in
-docs/performance.md#compile-ahead.  This module imports no numba until the helper
-runs, so the command line can start the helper before its own imports.
+Measured in docs/performance.md#compile-ahead and by `neuroelbow bench --startup`
+(the cold protocol).  This module imports no numba until the helper runs, so the
+command line can start the helper before its own imports.
 """
 
 from __future__ import annotations
@@ -40,8 +40,11 @@ from pathlib import Path
 ENV = "NEUROELBOW_COMPILE_AHEAD"
 
 _PACKAGE = Path(__file__).resolve().parent
-UNIT_KERNEL_SOURCE = _PACKAGE / "muscle_kernels.py"
-UNIT_KERNEL_NAME = "muscle_kernels.muscles_step_trial"
+# the unit kernel: its source, the name numba caches it under, and what compiles it
+# (named, not imported: this module stays beneath the kernels, and numba-free)
+UNIT_KERNEL_SOURCE = _PACKAGE / "ccalls.py"
+UNIT_KERNEL_NAME = "ccalls.unit_step_c"
+UNIT_KERNEL_BUILD = ("neuroelbow.ccalls", "unit_step_address")
 
 _helper: subprocess.Popen | None = None
 _lock = threading.Lock()
@@ -55,7 +58,7 @@ def enabled() -> bool:
 
 
 def cache_dirs(source: Path = UNIT_KERNEL_SOURCE) -> list[Path]:
-    """Where numba's cache may keep the compiled functions of source, in the order of
+    """Where numba's cache may keep the compiled functions of source (a path), in the order of
     its cache locators (numba.core.caching): NUMBA_CACHE_DIR when set (a subdirectory
     named after the source's directory and its SHA-1); else the source's __pycache__,
     then the user-wide cache (numba uses the first it can write; both are looked in).
@@ -113,7 +116,7 @@ def start() -> bool:
 
 def helper() -> subprocess.Popen | None:
     """This process's helper (a subprocess.Popen), if one was started: its returncode
-    is 0 once it compiled (or loaded) the unit kernel."""
+    is 0 once it compiled (or loaded) the unit kernel (ccalls.unit_step_c)."""
     return _helper
 
 
@@ -154,26 +157,6 @@ def _close(h) -> None:
         pass
 
 
-def unit_kernel_signature() -> tuple:
-    """The numba argument types with which the closed loop calls
-    muscle_kernels.muscles_step_trial: (trial int64, t and dt float64, e, l_mtc, v_mtc
-    (M,) float64, MuscleIn, UnitState, force (M,) float64), built from example groups
-    of the dtypes engine.run gives them (their sizes do not enter the types).
-    tests/test_compile_ahead.py checks them against a run's."""
-    import numba
-    import numpy as np
-
-    from .kernel_inputs import MuscleIn, UnitState
-
-    z2, z3, u3 = np.zeros((2, 1)), np.zeros((1, 2, 1)), np.zeros((1, 2, 1), np.uint64)
-    mus = MuscleIn(rte=z2, fmax=z2, kse=z2, keys=u3, mp=np.zeros(1), isi_cv=np.zeros(2),
-                   rate_mode=np.zeros(2, np.uint8))
-    st = UnitState(g=z3, l=z3, n=z3, tn=z3, c=u3, out_f=z3, out_q=z3, out_s=np.zeros((1, 2, 1), np.uint8),
-                   out_j=z3, ci=np.zeros((1, 2, 2)), ts=z3)
-    v = np.zeros(2)
-    return tuple(numba.typeof(a) for a in (np.int64(0), 0.0, 0.0, v, v, v, mus, st, v))
-
-
 def _lifeline() -> None:
     try:
         while sys.stdin.buffer.read(4096):
@@ -184,15 +167,16 @@ def _lifeline() -> None:
 
 
 def _helper_main() -> None:
-    """The helper process: compile (or load) the unit kernel into numba's cache, then
-    end; end at once when the process that started it ends."""
+    """The helper process: compile (or load) the unit kernel (ccalls.unit_step_c) into
+    numba's cache, then end; end at once when the process that started it ends."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     threading.Thread(target=_lifeline, name="neuroelbow-lifeline", daemon=True).start()
     status = 0
     try:
-        from .muscle_kernels import muscles_step_trial
+        import importlib
 
-        muscles_step_trial.compile(unit_kernel_signature())
+        module, name = UNIT_KERNEL_BUILD
+        getattr(importlib.import_module(module), name)()
     except BaseException:  # noqa: BLE001 - only time is lost: the loop compiles it itself
         status = 1
     os._exit(status)  # no interpreter teardown under the lifeline's blocking read

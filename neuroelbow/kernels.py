@@ -10,8 +10,9 @@ noise therefore does not depend on the scheduling of threads or on which other
 trials share the batch: batched and one-at-a-time runs are bit-identical.  Keys
 come from ``numpy.random.SeedSequence`` (see :mod:`neuroelbow.engine`).
 
-The fused loop :func:`simulate` advances the muscles and calls MuJoCo's own
-``mj_step`` (through its C address) for every trial, in parallel over trials (one
+The fused loop :func:`simulate` advances the muscles (the units' step
+``ccalls.unit_step_c``, a C function of its own) and calls MuJoCo's own ``mj_step``, both
+through their C addresses, for every trial, in parallel over trials (one
 block of trials per thread, each a GIL-free compiled call), with no Python inside the
 1 ms step loop.  Its inputs travel grouped by meaning, as named tuples
 (``typing.NamedTuple``; numba types one of arrays and scalars as a struct, so
@@ -58,6 +59,7 @@ from numba.core import types
 from numba.extending import intrinsic
 
 from . import compile_ahead
+from .ccalls import call_mj_step, call_unit_step, f64_ptr, unit_step_address, unit_tables
 from .params import ModelParams
 # the JIT policy and the loop's inputs and constants, re-exported: K.pjit, K.ControlIn, K.P_*, ...
 from .jit import *  # noqa: F401,F403
@@ -74,42 +76,12 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
+    "ccalls.py": "163d7e5eee8b3a6132d587a8a7f71de20ec1054852679156bc7394246f5dcf84",
     "jit.py": "dbef4c0d9d2e9961fe79007010ab053218de4715437b84fe7c309259cfb3788b",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
     "muscle_kernels.py": "0ef52e2ff887d6a494df3991650ca050534183e48d12bb8c8db3a41e329a6623",
     "control_kernels.py": "e2877f1f6374c0258816cec8df13782df2a611bbb7fa0751a37aaf34f870f9ec",
 }
-
-
-# ========================================================================================
-# Calling MuJoCo from compiled code
-# ========================================================================================
-@intrinsic
-def call_mj_step(typingctx, fn_addr, model_addr, data_addr):
-    """Call ``void mj_step(const mjModel*, mjData*)`` given its address.  The address
-    is a run-time value, so the compiled loop stays cacheable across processes."""
-    sig = types.void(types.int64, types.int64, types.int64)
-
-    def codegen(context, builder, signature, args):
-        fa, ma, da = args
-        vp = ir.IntType(8).as_pointer()
-        fnty = ir.FunctionType(ir.VoidType(), [vp, vp])
-        fn = builder.inttoptr(fa, fnty.as_pointer())
-        builder.call(fn, [builder.inttoptr(ma, vp), builder.inttoptr(da, vp)])
-        return context.get_dummy_value()
-
-    return sig, codegen
-
-
-@intrinsic
-def _f64_ptr(typingctx, addr):
-    """A float64* from an address, for numba.carray over MjData's buffers."""
-    sig = types.CPointer(types.float64)(types.int64)
-
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], ir.DoubleType().as_pointer())
-
-    return sig, codegen
 
 
 # ========================================================================================
@@ -210,21 +182,24 @@ def closed_loop(k0, k1, dt, plant, muscles, state, kind, e0, plan, fb, inv, fld,
     use_emg = out.emg.shape[0] == nt
     nsens = max(plant.s_angle, plant.s_velocity, plant.s_torque) + 1
     use_ci = bool(muscles.mp[P_CI_SD] > 0.0) and state.ci.shape[0] == nt
-    if compile_ahead.pending():  # a cold cache: a helper compiles the unit kernel (neuroelbow.compile_ahead)
-        if use_emg:  # meanwhile, the loop's other callee
-            add_muaps.compile(tuple(numba.typeof(a) for a in (
-                np.int64(0), np.int64(k0), float(dt), state.out_s, state.ts, out.emg_amp, out.emg_lam, out.emg_fs,
-                out.emg, out.emg_rect)))
+    unit_addrs, unit_dims = unit_tables(muscles, state)
+    args = (k0, k1, dt, plant, muscles, state, kind, e0, plan, fb, inv, fld, batch, out, count, use_emg, use_ci, nsens)
+    if compile_ahead.pending():  # a cold cache: a helper compiles the unit kernel (neuroelbow.compile_ahead);
+        # meanwhile this compiles the loop, which needs the unit kernel's address only to run
+        closed_loop_block.compile(tuple(numba.typeof(a) for a in (np.int64(0), np.int64(nt), *args, 0, unit_addrs,
+                                                                   unit_dims)))
         compile_ahead.wait()
-    run_blocks(lambda i0, i1: closed_loop_block(i0, i1, k0, k1, dt, plant, muscles, state, kind, e0, plan, fb, inv,
-                                                fld, batch, out, count, use_emg, use_ci, nsens),
+    unit_fn = unit_step_address()
+    run_blocks(lambda i0, i1: closed_loop_block(i0, i1, *args, unit_fn, unit_addrs, unit_dims),
                nt, per_thread=BLOCKS_PER_THREAD)
 
 
 @jit
 def closed_loop_block(i0, i1, k0, k1, dt, plant, muscles, state, kind, e0, plan, fb, inv, fld, batch, out,
-                      count, use_emg, use_ci, nsens):
-    """closed_loop's trials i0..i1-1, one after another (see simulate)."""
+                      count, use_emg, use_ci, nsens, unit_fn, unit_addrs, unit_dims):
+    """closed_loop's trials i0..i1-1, one after another (see simulate); the units' step is
+    the C function at address unit_fn (unit_step_c) over unit_tables' unit_addrs and
+    unit_dims."""
     addrs = plant.addrs
     hist, err, det_trial = out.hist, out.err, out.det_trial
     det_f, det_q, det_s = out.det_f, out.det_q, out.det_s
@@ -235,12 +210,12 @@ def closed_loop_block(i0, i1, k0, k1, dt, plant, muscles, state, kind, e0, plan,
     nu = muscles.rte.shape[1]
     ci = state.ci
     for i in range(i0, i1):
-        qpos = numba.carray(_f64_ptr(addrs[i, A_QPOS]), 1)
-        qvel = numba.carray(_f64_ptr(addrs[i, A_QVEL]), 1)
-        ctrl = numba.carray(_f64_ptr(addrs[i, A_CTRL]), 2)
-        qfrc = numba.carray(_f64_ptr(addrs[i, A_QFRC_APPLIED]), 1)
-        sdata = numba.carray(_f64_ptr(addrs[i, A_SENSOR]), nsens)
-        qcon = numba.carray(_f64_ptr(addrs[i, A_QFRC_CONSTRAINT]), 1)
+        qpos = numba.carray(f64_ptr(addrs[i, A_QPOS]), 1)
+        qvel = numba.carray(f64_ptr(addrs[i, A_QVEL]), 1)
+        ctrl = numba.carray(f64_ptr(addrs[i, A_CTRL]), 2)
+        qfrc = numba.carray(f64_ptr(addrs[i, A_QFRC_APPLIED]), 1)
+        sdata = numba.carray(f64_ptr(addrs[i, A_SENSOR]), nsens)
+        qcon = numba.carray(f64_ptr(addrs[i, A_QFRC_CONSTRAINT]), 1)
         e = np.empty(nm)
         lm = np.empty(nm)
         vm = np.empty(nm)
@@ -269,7 +244,7 @@ def closed_loop_block(i0, i1, k0, k1, dt, plant, muscles, state, kind, e0, plan,
             # the common synaptic input (docs/model.md#decision-common-synaptic-input): e becomes what the units receive
             if use_ci:
                 apply_common_input(i, k, e, muscles.keys, ci, muscles.mp)
-            muscles_step_trial(i, t, dt, e, lm, vm, muscles, state, force)
+            call_unit_step(unit_fn, i, t, dt, e, lm, vm, unit_addrs, unit_dims, force)
             if use_emg:  # the surface EMG: this step's discharges add their MUAPs
                 add_muaps(i, k0, dt, state.out_s, state.ts, out.emg_amp, out.emg_lam, out.emg_fs, emg, emg_rect)
             # --- the resistive field (control_kernels: one function per FIELD_* kind)

@@ -123,8 +123,9 @@ NOT_DERIVED = {
     # this process's MuJoCo library: its C functions and its mjData struct's layout, the
     # same for every model
     ("plant.py", "_c_api"), ("plant.py", "_LAYOUT"),
-    # the compile-ahead helper process this process started (one per process)
-    ("compile_ahead.py", "start"),
+    # the compile-ahead helper process this process started (one per process), and the
+    # units' C function (compiled or loaded from numba's cache once per process)
+    ("compile_ahead.py", "start"), ("ccalls.py", "unit_step_cfunc"),
 }
 
 

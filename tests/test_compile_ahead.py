@@ -1,11 +1,13 @@
 """Compile-ahead (neuroelbow.compile_ahead): with numba's cache cold, a helper process
 compiles the motor-unit kernel while the command does the rest.
 
-* The guess of where numba caches, and of the kernel's argument types, is numba's
-  own (checked against the dispatcher's cache path and against a run's loop).
+* The guess of where numba caches is numba's own (checked against a dispatcher's
+  cache path).
+* The unit kernel behind its C signature (ccalls.unit_step_c, which the loop calls
+  through its address) steps the units exactly as muscles_step_trial does.
 * A cold run of the command line starts the helper, the loop then loads the unit
-  kernel from the cache (a cache hit, not a second compile), compiles the EMG's
-  kernel once, and prints exactly what a warm run prints.
+  kernel from the cache (a cache hit, not a second compile) and prints exactly what
+  a warm run prints.
 * A warm cache starts no helper; NEUROELBOW_COMPILE_AHEAD=0 starts none; the helper
   ends when the process that started it ends, even mid-compile, and when a
   command stops before its loop.
@@ -29,14 +31,14 @@ ARGV = ["isometric", "--excitation", "10", "--trials", "2", "--duration", "0.05"
 
 
 def test_the_cache_directories_include_numbas_own():
-    from neuroelbow import muscle_kernels as MK
+    from neuroelbow import kernels as K
 
-    assert os.path.abspath(MK.muscles_step_trial.stats.cache_path) in [str(d) for d in CA.cache_dirs()]
+    assert os.path.abspath(K.closed_loop_block.stats.cache_path) in [str(d) for d in CA.cache_dirs()]
 
 
 def test_the_cache_directory_under_numba_cache_dir_is_numbas(tmp_path):
-    code = ("import json; from neuroelbow import muscle_kernels as MK, compile_ahead as CA; "
-            "print(json.dumps([MK.muscles_step_trial.stats.cache_path, [str(d) for d in CA.cache_dirs()]]))")
+    code = ("import json; from neuroelbow import kernels as K, compile_ahead as CA; "
+            "print(json.dumps([K.closed_loop_block.stats.cache_path, [str(d) for d in CA.cache_dirs()]]))")
     p = subprocess.run([sys.executable, "-c", code], env=dict(ENV, NUMBA_CACHE_DIR=str(tmp_path / "nc")),
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr
@@ -44,20 +46,66 @@ def test_the_cache_directory_under_numba_cache_dir_is_numbas(tmp_path):
     assert ours == [numba_path]
 
 
-def test_the_unit_kernels_signature_is_the_one_the_loop_calls_it_with():
-    """The groups' types in the loop's own signature (a run of this process, compiled
-    or loaded) are the example's, and the per-muscle vectors are the arrays np.empty
-    makes in the loop; the scalars are what numba types the loop's trial index, t and dt."""
-    import numba
+def _units(seed, excitation):
+    """Three trials' units at equilibrium for the excitations (T, 2), their keys from
+    seed, at lengths a little apart; with the surface EMG's discharge times recorded
+    and the common input's state (so all 18 arrays are full)."""
     import numpy as np
 
-    from neuroelbow import kernels as K
+    from neuroelbow import engine, kernels as K
 
-    ne.isometric(ne.Model(), excitation=[10.0], trials=1, duration_s=0.02, discard_s=0.0)
-    sig = CA.unit_kernel_signature()
-    loops = K.closed_loop_block.signatures
-    assert loops and all(s[6] == sig[6] and s[7] == sig[7] for s in loops), (loops, sig)
-    assert sig[:6] + sig[8:] == (numba.int64, numba.float64, numba.float64) + (numba.typeof(np.empty(2)),) * 4
+    m = ne.Model()
+    keys = engine.trial_keys(seed, engine.STREAM_LEVELS, range(3), 2, m.params.pool.n_units)
+    lm = np.full((3, 2), m.params.muscle.l_mtc_ref_m) + np.array([[0.0], [1e-3], [-1e-3]])
+    st, (rte, fmax, kse), mp = engine.build_state(m.params, keys, excitation, lm, dt=m.plant.dt)
+    mus = K.conform(K.MuscleIn(rte=rte, fmax=fmax, kse=kse, keys=keys, mp=mp, isi_cv=np.full(2, 0.2),
+                               rate_mode=np.zeros(2, np.uint8)))
+    return mus, st, lm, m.plant.dt
+
+
+def test_the_unit_kernels_c_form_steps_the_units_as_muscles_step_trial_does():
+    """One state stepped 300 steps by muscles_step_trial (called from Python) and a copy
+    by unit_step_c (called through its C function, ctypes, over unit_tables): every
+    array of the state and every force bit for bit the same, on trials whose units
+    discharge (the noise, first phases and refractory floor all taken)."""
+    import ctypes
+
+    import numpy as np
+
+    from neuroelbow import ccalls as C, kernels as K
+
+    mus, st, lm, dt = _units(7, np.array([[30.0, 10.0], [60.0, 0.0], [5.0, 90.0]]))
+    twin = K.UnitState(*(a.copy() for a in st))
+    addrs, dims = C.unit_tables(mus, twin)
+    fn = C.unit_step_cfunc().ctypes
+    e = np.array([30.0, 10.0])
+    vm = np.array([1e-3, -1e-3])
+    ptr = lambda a: a.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+    spikes = 0
+    for k in range(300):
+        for i in range(3):
+            f_a, f_b = np.zeros(2), np.zeros(2)
+            lmi = np.ascontiguousarray(lm[i])
+            K.muscles_step_trial(np.int64(i), k * dt, dt, e, lmi, vm, mus, st, f_a)
+            fn(i, k * dt, dt, ptr(e), ptr(lmi), ptr(vm), addrs.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
+               dims.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)), ptr(f_b))
+            assert f_a.tobytes() == f_b.tobytes(), (k, i, f_a, f_b)
+        spikes += int(st.out_s.sum())
+    assert spikes > 100, spikes
+    for name, a, b in zip(K.UnitState._fields, st, twin):
+        assert a.tobytes() == b.tobytes(), name
+
+
+def test_the_unit_tables_refuse_an_array_of_another_kind():
+    import numpy as np
+
+    from neuroelbow import ccalls as C
+
+    mus, st, _, _ = _units(1, np.array([[10.0, 10.0]] * 3))
+    with pytest.raises(ValueError, match="unit array 11"):
+        C.unit_tables(mus, st._replace(c=st.c.astype(np.int64)))
+    with pytest.raises(ValueError, match="unit array 7"):
+        C.unit_tables(mus, st._replace(g=np.asfortranarray(st.g)))
 
 
 def test_a_warm_cache_starts_no_helper_and_a_cold_one_is_seen(monkeypatch, tmp_path):
@@ -78,12 +126,12 @@ from neuroelbow.cli import main
 out = io.StringIO()
 with contextlib.redirect_stdout(out):
     rc = main(ARGV)
-from neuroelbow import compile_ahead as CA, kernels as K, muscle_kernels as MK
+from neuroelbow import ccalls as C, compile_ahead as CA, kernels as K
 h = CA.helper()
+loaded = C.unit_step_cfunc.cache_info().currsize
 print(json.dumps({"rc": rc, "out": out.getvalue(), "helper": None if h is None else h.returncode,
-                  "unit_hits": sum(MK.muscles_step_trial.stats.cache_hits.values()),
-                  "unit_misses": sum(MK.muscles_step_trial.stats.cache_misses.values()),
-                  "emg_kernels": len(K.add_muaps.signatures) + sum(K.add_muaps.stats.cache_hits.values())}))
+                  "unit_hits": C.unit_step_cfunc().cache_hits if loaded else None,
+                  "loop_misses": sum(K.closed_loop_block.stats.cache_misses.values())}))
 """
 
 
@@ -96,15 +144,15 @@ def _run(argv, cache, **env):
 
 @pytest.mark.slow
 def test_a_cold_run_loads_the_unit_kernel_the_helper_compiled(tmp_path):
-    """An empty cache: the helper ran and succeeded, the loop's compile found the unit
-    kernel in the cache (a hit, no miss: it did not compile it again) and compiled the
-    EMG's kernel once; a second, warm run starts no helper and prints the same."""
+    """An empty cache: the helper ran and succeeded, and the command, which compiled the
+    loop meanwhile, found the unit kernel in the cache (a hit: it did not compile it
+    again); a second, warm run starts no helper, loads both and prints the same."""
     cold = _run(ARGV, tmp_path)
     assert cold["rc"] == 0 and cold["helper"] == 0, cold
-    assert (cold["unit_hits"], cold["unit_misses"]) == (1, 0), cold
-    assert cold["emg_kernels"] == 1, cold
+    assert cold["unit_hits"] == 1 and cold["loop_misses"] == 1, cold
     warm = _run(ARGV, tmp_path)
     assert warm["rc"] == 0 and warm["helper"] is None, warm
+    assert warm["unit_hits"] == 1 and warm["loop_misses"] == 0, warm
     assert warm["out"] == cold["out"]
 
 

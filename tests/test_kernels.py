@@ -236,7 +236,7 @@ def test_initial_state_is_at_equilibrium(params):
                 assert abs(K.ce_velocity(f, q, K.force_length(lce, mp), lce, mp)) < 1e-9
 
 
-@pytest.mark.parametrize("module", ["kernels", "muscle_kernels", "control_kernels"])
+@pytest.mark.parametrize("module", ["kernels", "ccalls", "muscle_kernels", "control_kernels"])
 def test_compiled_modules_record_the_sources_they_bake_in(module):
     """numba's cache checks only the file that defines a cached function, so a module of
     compiled code records the SHA-256 of every file whose values it bakes in (its

@@ -37,10 +37,11 @@ LAYERS = [
     {"neuroelbow.engine", "neuroelbow.impedance", "neuroelbow.fields", "neuroelbow.controllers"},
     {"neuroelbow.plant", "neuroelbow.emg"},
     {"neuroelbow.kernels"},
+    {"neuroelbow.ccalls"},
     {"neuroelbow.muscle_kernels"},
     {"neuroelbow.kernel_inputs"},
     {"neuroelbow.control_kernels"},
-    {"neuroelbow.pool", "neuroelbow.paramsets", "neuroelbow.jit"},
+    {"neuroelbow.pool", "neuroelbow.paramsets", "neuroelbow.jit", "neuroelbow.compile_ahead"},
     # leaves: parameters, plain measures, files, terminal tables, progress, the version
     {"neuroelbow.registry", "neuroelbow.build", "neuroelbow.dask_worker", "neuroelbow.plan_store"},
     {"neuroelbow.params", "neuroelbow.measures", "neuroelbow.io", "neuroelbow.report", "neuroelbow.progress",
