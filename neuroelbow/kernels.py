@@ -53,10 +53,7 @@ import math
 
 import numba
 import numpy as np
-from llvmlite import ir
 from numba import prange
-from numba.core import types
-from numba.extending import intrinsic
 
 from . import compile_ahead
 from .ccalls import call_mj_step, call_unit_step, f64_ptr, unit_step_address, unit_tables
