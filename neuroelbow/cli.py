@@ -116,7 +116,7 @@ def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
                      "e.g. paper,common-drive")
     model_opts(iso)
     rrd_opts(iso, trial="which trial to record, counted over all levels (default 0)")
-    iso.set_defaults(runs_loop=True, func=cmd_isometric, flags=FLAGS)
+    iso.set_defaults(runs_loop=True, compiles=True, func=cmd_isometric, flags=FLAGS)
 
     def flex_common(sp):
         sp.add_argument("--amplitude", default=40.0, type=number, help="flexion amplitude in deg (default 40)")
@@ -144,7 +144,7 @@ def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
     flex.add_argument("--plot", help="write the mean spectra of speed and acceleration over the CV window as PNG here")
     flex_common(flex)
     rrd_opts(flex)
-    flex.set_defaults(runs_loop=True, func=cmd_flex, flags=FLAGS)
+    flex.set_defaults(runs_loop=True, compiles=True, func=cmd_flex, flags=FLAGS)
 
     sweep = sub.add_parser("sweep", help="slow flexion over speeds x resistances")
     sweep.add_argument("--speeds", default=[5.0, 10.0], type=float_list, help="target speeds in deg/s (default 5,10)")
@@ -157,7 +157,7 @@ def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
     rrd_opts(sweep, trial=False)
     sweep.add_argument("--rrd-condition", type=float_list,
                        help="SPEED,RESISTANCE of the condition to record (default: the first)")
-    sweep.set_defaults(runs_loop=True, func=cmd_sweep, flags=SWEEP_FLAGS)
+    sweep.set_defaults(runs_loop=True, compiles=True, func=cmd_sweep, flags=SWEEP_FLAGS)
 
     st = sub.add_parser("study", help="a factorial study from a TOML file, in chunks, to Parquet tables")
     st.add_argument("study", help="the study file (TOML: scenario, trials, seed, [factors], [params], ...)")
@@ -166,13 +166,13 @@ def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
     st.add_argument("--scheduler", help="run the chunks on Dask: a scheduler's address (tcp://host:8786) or local:N "
                     "(a LocalCluster of N worker processes on this machine)")
     st.add_argument("--chunk-trials", type=integer, help="trials per chunk (default: 16 per core, memory-bounded)")
-    st.set_defaults(func=cmd_study, flags={"chunk_trials": "--chunk-trials", "scheduler": "--scheduler"})
+    st.set_defaults(compiles=True, func=cmd_study, flags={"chunk_trials": "--chunk-trials", "scheduler": "--scheduler"})
 
     rep = sub.add_parser("replay", help="re-run a result JSON (or a study directory) and check the numbers are identical")
     rep.add_argument("file", help="a JSON written by isometric, flex or sweep --json, or a study's --out directory")
     rep.add_argument("--json", help="write the replay's results here (a study directory's: the replay's report, "
                      "identical or the differences)")
-    rep.set_defaults(func=cmd_replay)
+    rep.set_defaults(compiles=True, func=cmd_replay)
 
     view = sub.add_parser("view", help="open a saved .rrd recording in rerun's viewer (--web: in a browser)")
     view.add_argument("file", help="a recording written with --rrd")
@@ -188,7 +188,7 @@ def build_parser(lazy: bool = False) -> argparse.ArgumentParser:
     demo.add_argument("--overwrite", action="store_true", help="write into a non-empty --out, replacing the "
                       "demo's outputs there (isometric.json, flex.json, fig3.png)")
     rrd_opts(demo, trial=False)
-    demo.set_defaults(runs_loop=True, func=cmd_demo)
+    demo.set_defaults(runs_loop=True, compiles=True, func=cmd_demo)
 
     bench = sub.add_parser("bench", help="speed against this machine's floor")
     bench.add_argument("--json", help="write the numbers as JSON here")
@@ -346,6 +346,10 @@ def _main(argv) -> int:
         from . import compile_ahead as ahead
 
         ahead.start()
+    if getattr(args, "compiles", False):  # a signal inside numba's compiler acts once it is done
+        from .jit import hold_signals_while_compiling
+
+        hold_signals_while_compiling()
     from .io import NonFiniteResultError, Terminated
     from .params import ParameterError
 

@@ -8,11 +8,12 @@ from __future__ import annotations
 import functools
 import importlib.util
 import os
+import signal
 import sys
 import threading
 
 import numba
-from numba.core import types
+from numba.core import event, types
 from numba.extending import intrinsic
 
 
@@ -61,6 +62,76 @@ def set_num_threads(n: int) -> None:
     """numba.set_num_threads, after choosing the threading layer (which starts numba's pool)."""
     use_threading_layer()
     numba.set_num_threads(n)
+
+
+_HOLD_LOCK = threading.Lock()
+_HOLD_REGISTERED = False
+
+
+def hold_signals_while_compiling() -> None:
+    """From now on, a Ctrl-C or SIGTERM that comes while this process's main thread
+    holds numba's compiler lock (compiling a kernel, or loading one from the cache) is
+    held until the lock is released, then acts as it would have (its handler runs
+    there: KeyboardInterrupt, or the command line's SIGTERM handler).  Raised
+    inside numba's compiler, the exception either broke its state (a later "no
+    compiled object yet" RuntimeError and a traceback) or was swallowed by a ctypes
+    callback of LLVM's ("Exception ignored on calling ctypes callback function"),
+    and the run went on as if it had not come.  A signal then takes effect when the
+    function being compiled is done: up to a few seconds on a first run, none on a
+    warm one (a kernel's load is milliseconds).  Only in the main thread (where
+    Python runs signal handlers; a signal while another thread compiles reaches the
+    main thread elsewhere) and only for Python handlers (an ignored or default
+    disposition is left alone).  Called by the command line, which owns its
+    process's signals; once per process."""
+    global _HOLD_REGISTERED
+    with _HOLD_LOCK:
+        if _HOLD_REGISTERED:
+            return
+        event.register("numba:compiler_lock", _CompileSignalHold())
+        _HOLD_REGISTERED = True
+
+
+class _CompileSignalHold(event.Listener):
+    """numba:compiler_lock listener of hold_signals_while_compiling: at the start of
+    the main thread's outermost hold of the lock it installs recording handlers; at
+    its end it puts the previous handlers back and hands the first signal that came
+    to its handler (a second one would act at once too, so one is enough)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.depth = 0
+        self.saved = {}
+        self.came = []
+
+    def notify(self, ev):
+        if threading.current_thread() is threading.main_thread():
+            super().notify(ev)
+
+    def on_start(self, ev):
+        self.depth += 1
+        if self.depth == 1:
+            self.came, self.saved = [], {}
+            for s in self.SIGNALS:
+                h = signal.getsignal(s)
+                if callable(h):
+                    self.saved[s] = h
+                    signal.signal(s, self._record)
+
+    def on_end(self, ev):
+        if self.depth == 0:
+            return
+        self.depth -= 1
+        if self.depth == 0:
+            saved, came = self.saved, self.came
+            self.saved, self.came = {}, []
+            for s, h in saved.items():
+                signal.signal(s, h)
+            for s, frame in came[:1]:
+                saved[s](s, frame)
+
+    def _record(self, signum, frame):
+        self.came.append((signum, frame))
 
 
 def load_target_without_blas_probe() -> None:

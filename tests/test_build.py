@@ -117,6 +117,7 @@ def _module_caches(path: Path):
 NOT_DERIVED = {
     ("cli.py", "main"),  # global _ENDING: the process is ending (a signal's exit status)
     ("jit.py", "use_threading_layer"),  # numba's threading layer, chosen once per process
+    ("jit.py", "hold_signals_while_compiling"),  # a numba event listener, registered once per process
     ("record.py", "_rerun"), ("viewer.py", "_rerun"),  # rerun, imported on first use
     ("fields.py", "FIELD_KINDS"),  # the registry of field kinds, filled by @register at import
     ("controllers.py", "CONTROLLER_KINDS"),  # the registry of controller kinds, likewise

@@ -199,3 +199,44 @@ def test_the_helper_ends_with_the_process_that_started_it(tmp_path):
         pytest.fail(f"helper {pid} still runs 30 s after its parent ended")
     assert time.monotonic() - t0 < 2.5
     assert not list(tmp_path.rglob("*.nbi")), "it ended before writing the cache"
+
+
+HOLD = r"""
+import os, signal, sys, threading, time
+import numba
+from neuroelbow.jit import hold_signals_while_compiling
+hold_signals_while_compiling()
+SIG = getattr(signal, sys.argv[1])
+class Stop(BaseException):
+    pass
+if SIG == signal.SIGTERM:
+    def on_term(s, f):
+        raise Stop()
+    signal.signal(signal.SIGTERM, on_term)
+src = "def f(x):\n    s = 0.0\n" + "".join(f"    s += x * {k} - (x / {k + 1}) ** 2\n" for k in range(150)) + "    return s\n"
+ns = {}
+exec(src, ns)
+f = numba.njit(cache=False)(ns["f"])
+threading.Timer(0.3, lambda: os.kill(os.getpid(), SIG)).start()
+t0 = time.perf_counter()
+try:
+    f(1.0)
+    print("not interrupted")
+except (KeyboardInterrupt, Stop) as e:
+    # the compile finished before the exception: f is compiled and right
+    print(type(e).__name__, len(f.signatures), f(2.0) == ns["f"](2.0), f"{time.perf_counter() - t0:.2f}")
+"""
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_signal_during_a_compile_acts_once_the_compile_is_done(sig, tmp_path):
+    """A signal that comes while the main thread compiles (a function whose compile takes
+    ~1-2 s, signalled after 0.3 s) is held until numba's compiler lock is released and
+    then raised by its own handler: KeyboardInterrupt, or the program's SIGTERM handler's
+    exception, and the function is compiled whole and right (raised inside numba's
+    compiler, it broke its state or was swallowed by an LLVM callback)."""
+    p = subprocess.run([sys.executable, "-c", HOLD, sig], capture_output=True, text=True, timeout=600,
+                       env=dict(ENV, NUMBA_CACHE_DIR=str(tmp_path)))
+    assert p.returncode == 0, p.stderr
+    name, nsig, right, _ = p.stdout.split()
+    assert (name, nsig, right) == ("KeyboardInterrupt" if sig == "SIGINT" else "Stop", "1", "True"), p.stdout
