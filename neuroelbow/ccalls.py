@@ -31,7 +31,7 @@ from .muscle_kernels import muscles_step_trial
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current)
 SOURCES_SHA256 = {
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
-    "muscle_kernels.py": "0ef52e2ff887d6a494df3991650ca050534183e48d12bb8c8db3a41e329a6623",
+    "muscle_kernels.py": "51d4b075c2d9c58adfd763992567a59da822f5b57dbb98c55f90b71afb3b7804",
 }
 
 

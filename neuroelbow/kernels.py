@@ -73,11 +73,11 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
-    "ccalls.py": "163d7e5eee8b3a6132d587a8a7f71de20ec1054852679156bc7394246f5dcf84",
-    "jit.py": "dbef4c0d9d2e9961fe79007010ab053218de4715437b84fe7c309259cfb3788b",
+    "ccalls.py": "d8a70768ca39dbe34aa168a71116e4c8699b1b91c5c26bc02fb8041a117ba329",
+    "jit.py": "d8dafe282fab60b5d33c05295dfaa5c9ef238c23a27e4c426baf21b36985c109",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
-    "muscle_kernels.py": "0ef52e2ff887d6a494df3991650ca050534183e48d12bb8c8db3a41e329a6623",
-    "control_kernels.py": "e2877f1f6374c0258816cec8df13782df2a611bbb7fa0751a37aaf34f870f9ec",
+    "muscle_kernels.py": "51d4b075c2d9c58adfd763992567a59da822f5b57dbb98c55f90b71afb3b7804",
+    "control_kernels.py": "9bb5fe1b8a5024be0dd937e212200a3d1e6a344cd8db6976c35493429ffac693",
 }
 
 

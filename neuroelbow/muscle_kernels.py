@@ -30,7 +30,7 @@ from .kernel_inputs import *  # noqa: F401,F403
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
-    "jit.py": "dbef4c0d9d2e9961fe79007010ab053218de4715437b84fe7c309259cfb3788b",
+    "jit.py": "d8dafe282fab60b5d33c05295dfaa5c9ef238c23a27e4c426baf21b36985c109",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
 }
 
