@@ -107,12 +107,15 @@ def unit_tables(muscles, state):
     in field order: what unit_step_c rebuilds them from.  Each must be C-contiguous
     and of its field's dtype (conform and engine.build_state make them so)."""
     arrays = (*muscles, *state)
+    names = [f"MuscleIn.{f}" for f in muscles._fields] + [f"UnitState.{f}" for f in state._fields]
+    if len(arrays) != NUNIT_ARRAYS:
+        raise ValueError(f"{len(arrays)} unit arrays, but unit_step_c rebuilds {NUNIT_ARRAYS} (UNIT_ARRAYS)")
     codes = {"F": np.float64, "Q": np.uint64, "B": np.uint8}
     dims = np.ones((NUNIT_ARRAYS, 3), dtype=np.int64)
-    for j, (a, (code, nd)) in enumerate(zip(arrays, UNIT_ARRAYS)):
+    for j, (name, a, (code, nd)) in enumerate(zip(names, arrays, UNIT_ARRAYS)):
         if a.dtype != codes[code] or a.ndim != nd or not a.flags.c_contiguous:
-            raise ValueError(f"unit array {j}: {a.dtype} {a.shape} is not a C-contiguous {codes[code].__name__} "
-                             f"array of {nd} dimensions")
+            raise ValueError(f"{name}: a {a.dtype} array of shape {a.shape}, not a C-contiguous "
+                             f"{codes[code].__name__} array of {nd} dimensions")
         dims[j, :nd] = a.shape
     return np.array([a.ctypes.data for a in arrays], dtype=np.int64), dims
 

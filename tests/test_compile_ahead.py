@@ -96,15 +96,28 @@ def test_the_unit_kernels_c_form_steps_the_units_as_muscles_step_trial_does():
         assert a.tobytes() == b.tobytes(), name
 
 
+def test_the_unit_arrays_are_the_groups_fields():
+    """UNIT_ARRAYS, which unit_step_c rebuilds positionally, has one entry per field of
+    MuscleIn and UnitState, of the dtype and dimensions engine.run gives each."""
+    import numpy as np
+
+    from neuroelbow import ccalls as C, kernels as K
+
+    mus, st, _, _ = _units(1, np.array([[10.0, 10.0]] * 3))
+    assert len(C.UNIT_ARRAYS) == len(K.MuscleIn._fields) + len(K.UnitState._fields)
+    codes = {np.dtype(np.float64): "F", np.dtype(np.uint64): "Q", np.dtype(np.uint8): "B"}
+    assert [(codes[a.dtype], a.ndim) for a in (*mus, *st)] == list(C.UNIT_ARRAYS)
+
+
 def test_the_unit_tables_refuse_an_array_of_another_kind():
     import numpy as np
 
     from neuroelbow import ccalls as C
 
     mus, st, _, _ = _units(1, np.array([[10.0, 10.0]] * 3))
-    with pytest.raises(ValueError, match="unit array 11"):
+    with pytest.raises(ValueError, match="UnitState.c: a int64 array"):
         C.unit_tables(mus, st._replace(c=st.c.astype(np.int64)))
-    with pytest.raises(ValueError, match="unit array 7"):
+    with pytest.raises(ValueError, match="UnitState.g: "):
         C.unit_tables(mus, st._replace(g=np.asfortranarray(st.g)))
 
 
