@@ -133,6 +133,22 @@ def test_a_warm_cache_starts_no_helper_and_a_cold_one_is_seen(monkeypatch, tmp_p
     assert not CA.enabled()
 
 
+def test_an_index_older_than_its_source_is_cold(monkeypatch, tmp_path):
+    """A cache index of the unit kernel from before its source changed (numba would
+    find its stamp stale) counts as cold; one written after it, as warm."""
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    (d,) = CA.cache_dirs()
+    d.mkdir(parents=True)
+    tag = f"py{sys.version_info.major}{sys.version_info.minor}{getattr(sys, 'abiflags', '')}"
+    index = d / f"{CA.UNIT_KERNEL_NAME}-1.{tag}.nbi"
+    index.write_bytes(b"")
+    src = CA.UNIT_KERNEL_SOURCE.stat().st_mtime
+    os.utime(index, (src - 10, src - 10))
+    assert CA.likely_cold()
+    os.utime(index, (src + 10, src + 10))
+    assert not CA.likely_cold()
+
+
 RUN = r"""
 import contextlib, io, json, sys
 from neuroelbow.cli import main
