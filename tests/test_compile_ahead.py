@@ -209,6 +209,20 @@ os._exit(0)
 """
 
 
+def _running(pid: int) -> bool:
+    """pid is a live process: it exists and is not a zombie (an orphan whose exit a
+    container's init has not collected yet has ended all the same)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return True
+
+
 def test_the_helper_ends_with_the_process_that_started_it(tmp_path):
     """The parent ends (here abruptly, os._exit) while its helper compiles into an
     empty cache: the helper sees its lifeline close and ends within a second or so
@@ -219,9 +233,7 @@ def test_the_helper_ends_with_the_process_that_started_it(tmp_path):
     pid = int(p.stdout.strip())
     t0 = time.monotonic()
     while time.monotonic() - t0 < 30:
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
+        if not _running(pid):
             break
         time.sleep(0.05)
     else:
