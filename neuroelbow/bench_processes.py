@@ -210,7 +210,11 @@ def bench_startup(log, floor_parts, cold: bool = True, rounds: int = 5) -> dict:
                 with tempfile.TemporaryDirectory() as cache:
                     out[f"f_cold_{name}_s"] = _process((*cli, *args), dict(env, NUMBA_CACHE_DIR=cache), cwd)[0]
         out["f_warm_protocol_s"] = med["protocol"]
-        log(f"(f) cold start (empty numba cache, compilation included), a new process: `neuroelbow "
+        from .compile_ahead import ENV, enabled
+
+        ahead = ("a helper process compiling the unit kernel alongside (neuroelbow.compile_ahead)" if enabled()
+                 else f"without the compile-ahead helper ({ENV}=0)")
+        log(f"(f) cold start (empty numba cache, compilation included; {ahead}), a new process: `neuroelbow "
             f"{' '.join(PROTOCOL_ARGS)}` {out['f_cold_protocol_s']:.1f} s (warm: {med['protocol']:.1f} s); "
             f"`neuroelbow {' '.join(COLD_MVC_ARGS)}` {out['f_cold_target_mvc_s']:.1f} s")
     return out
