@@ -55,37 +55,25 @@ def call_mj_step(typingctx, fn_addr, model_addr, data_addr):
     return sig, codegen
 
 
-@intrinsic
-def f64_ptr(typingctx, addr):
-    """A float64* from an address, for numba.carray over MjData's buffers."""
-    sig = types.CPointer(types.float64)(types.int64)
+def _pointer_from_address(dtype, doc: str):
+    """An intrinsic: a dtype* from an address (an int64), for numba.carray over memory
+    the caller owns; the LLVM pointer type is numba's own for CPointer(dtype)."""
+    @intrinsic
+    def cast(typingctx, addr):
+        sig = types.CPointer(dtype)(types.int64)
 
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], ir.DoubleType().as_pointer())
+        def codegen(context, builder, signature, args):
+            return builder.inttoptr(args[0], context.get_value_type(signature.return_type))
 
-    return sig, codegen
+        return sig, codegen
 
-
-@intrinsic
-def u64_ptr(typingctx, addr):
-    """A uint64* from an address (unit_step_c's keys and draw counters)."""
-    sig = types.CPointer(types.uint64)(types.int64)
-
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], ir.IntType(64).as_pointer())
-
-    return sig, codegen
+    cast.__doc__ = doc
+    return cast
 
 
-@intrinsic
-def u8_ptr(typingctx, addr):
-    """A uint8* from an address (unit_step_c's discharge counts and rate modes)."""
-    sig = types.CPointer(types.uint8)(types.int64)
-
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], ir.IntType(8).as_pointer())
-
-    return sig, codegen
+f64_ptr = _pointer_from_address(types.float64, "A float64* from an address (MjData's buffers, the unit arrays).")
+u64_ptr = _pointer_from_address(types.uint64, "A uint64* from an address (the units' keys and draw counters).")
+u8_ptr = _pointer_from_address(types.uint8, "A uint8* from an address (discharge counts and rate modes).")
 
 
 # ========================================================================================

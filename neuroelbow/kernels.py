@@ -73,7 +73,7 @@ from .control_kernels import control_excitations, field_torque_of  # noqa: E402
 # bakes in, by SHA-256 (tests/test_kernels.py keeps it current; updating it changes
 # this file, so its cached machine code is rebuilt)
 SOURCES_SHA256 = {
-    "ccalls.py": "efd8e848da36403207c440f3ff7cb1e3f58cd43e7b36ef93dc4ba7eb36abeecd",
+    "ccalls.py": "d70425a308ce0fe99fff8f2d40c8e93ef7193d29b89f9f2708e01e24f56af270",
     "jit.py": "d8dafe282fab60b5d33c05295dfaa5c9ef238c23a27e4c426baf21b36985c109",
     "kernel_inputs.py": "419722d3c9593f683ca5dfdab3a9aa40ed756f0890da92d1748c059f91d334dc",
     "muscle_kernels.py": "51d4b075c2d9c58adfd763992567a59da822f5b57dbb98c55f90b71afb3b7804",
